@@ -1,0 +1,39 @@
+# sc3env: two commands do everything (see README.md).
+#   make run   reproduce the paper's figures (and, as they land, the multi-loop comparison)
+#   make test  lint + the test suite
+PYTHON ?= python3.11
+VENV   := .venv
+PY     := $(VENV)/bin/python
+OUT    ?= results
+
+.PHONY: run test lint format bench clean
+
+# The venv is rebuilt whenever the pins change. torch is pinned to the CPU build 2.13.0
+# that lies on this machine's disk (pip takes the local wheel; nothing pulls CUDA builds).
+$(VENV)/.installed: pyproject.toml constraints.txt
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -c constraints.txt torch==2.13.0
+	$(PY) -m pip install --quiet -c constraints.txt -e ".[dev]"
+	@touch $@
+
+run: $(VENV)/.installed
+	$(PY) evaluate.py paper --out $(OUT)/paper
+	@echo "Paper reproduction written to $(OUT)/paper (summary.md, fig*.png, fig*.csv)"
+
+test: $(VENV)/.installed lint
+	$(PY) -m pytest -n 2 -q
+
+lint: $(VENV)/.installed
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+
+format: $(VENV)/.installed
+	$(VENV)/bin/ruff format .
+	$(VENV)/bin/ruff check --fix .
+
+bench: $(VENV)/.installed
+	$(PY) -m benchmarks.solvers
+
+clean:
+	rm -rf $(VENV) $(OUT) .pytest_cache .ruff_cache

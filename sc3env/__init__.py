@@ -1,0 +1,48 @@
+"""sc3env: task-oriented wireless scheduling for SC³ (sensing-communication-computing-control)
+loops.
+
+The model follows Fang et al., "Structured Connectivity for 6G Reflex Arc: Task-Oriented
+Virtual User and New Uplink-Downlink Tradeoff" (the paper), with the corrections and the
+multi-loop extension of ``docs/model.md``.
+"""
+
+from sc3env.config import LoopConfig
+from sc3env.control import (
+    Plant,
+    entropy_power,
+    excess_cost,
+    lqr_cost_bound,
+    riccati_pair,
+    stable_rate,
+)
+from sc3env.cycle import (
+    Allocation,
+    cycle_bits,
+    evaluate_allocation,
+    optimal_allocation_for_bandwidth,
+    optimal_times,
+    time_per_task_bit_s,
+)
+from sc3env.link import path_loss_db_paper, path_loss_db_uma, rate_bps
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Allocation",
+    "LoopConfig",
+    "Plant",
+    "__version__",
+    "cycle_bits",
+    "entropy_power",
+    "evaluate_allocation",
+    "excess_cost",
+    "lqr_cost_bound",
+    "optimal_allocation_for_bandwidth",
+    "optimal_times",
+    "path_loss_db_paper",
+    "path_loss_db_uma",
+    "rate_bps",
+    "riccati_pair",
+    "stable_rate",
+    "time_per_task_bit_s",
+]
