@@ -85,6 +85,7 @@ def solve_p3(
     bandwidth_hz: np.ndarray | float,
     *,
     max_iter: int = 100,
+    x0: np.ndarray | None = None,
 ) -> P3Solution:
     """Solve (P3) for every instance of a broadcast batch (see module docstring).
 
@@ -93,6 +94,8 @@ def solve_p3(
         rho: information-extraction ratio (the UL weight is ``1/rho``), > 0.
         bandwidth_hz: ``B_max`` (Hz), > 0.
         max_iter: iteration cap (bisection alone needs ~60 to reach machine precision).
+        x0: optional warm start, the UL fraction ``B_u / B_max`` in (0, 1) (for example the
+            previous solution when only ``bandwidth_hz`` changed a little).
     """
     c_u, c_d, rho_a, w = np.broadcast_arrays(
         *(np.asarray(x, dtype=float) for x in (c_ul_hz, c_dl_hz, rho, bandwidth_hz))
@@ -106,6 +109,9 @@ def solve_p3(
     r_d0 = np.log1p(2.0 * c_d / w)
     ratio = np.sqrt(r_d0 / (rho_a * r_u0))
     x = ratio / (1.0 + ratio)  # B_u / B_max
+    if x0 is not None:
+        x0 = np.broadcast_to(np.asarray(x0, dtype=float), x.shape)
+        x = np.where((x0 > 0) & (x0 < 1), x0, x)
     lo = np.zeros_like(x)
     hi = np.ones_like(x)
     done = np.zeros(x.shape, dtype=bool)
@@ -143,6 +149,6 @@ def solve_p3(
         objective_s_per_bit=fu + fd,
         # At the optimum u' = v'; the average is the better-conditioned estimate.
         marginal_s_per_bit_per_hz=0.5 * (du + dv),
-        curvature_s_per_bit_per_hz2=ddu * ddv / (ddu + ddv),
+        curvature_s_per_bit_per_hz2=1.0 / (1.0 / ddu + 1.0 / ddv),
         iterations=iterations,
     )

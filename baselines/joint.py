@@ -1,0 +1,736 @@
+"""The joint multi-loop optimum: all loops' UL/DL bandwidths (and shared CPU) at once.
+
+Problem (docs/model.md section 2), for K loops sharing a cell, per cycle::
+
+    minimize_{B_u,k, B_d,k, f_k >= 0}   sum_k  cost_k(D_k)
+    subject to                          sum_k (B_u,k + B_d,k) <= B_max
+                                        sum_k f_k <= f_max          (shared CPU only)
+
+where ``D_k = T_k / G_k``, ``G_k = 1/(rho_k R_u,k) + 1/R_d,k + alpha_k/(rho_k f_k)`` is the
+task information of loop ``k`` under the closed-form times (Theorem 1, eqs. (16)-(17)), and
+
+* stationary mode: ``cost_k = min(e_k(D_k), P_k)`` with the paper's excess cost
+  ``e_k(D) = s_k / (2^(2 (D - a_k)/n_k) - 1)`` (eq. (9) less its floor; ``inf`` for
+  ``D <= a_k``) and a finite penalty ``P_k`` (the env's cap on an unstable or nearly unstable
+  loop-cycle);
+* dynamic mode: the myopic next-cycle excess of the entropy-power recursion,
+  ``cost_k = n_k |det M_k|^(1/n_k) |det A_k|^(2/n_k) N_k 2^(-2 D_k / n_k)``
+  (docs/model.md section 4), written ``exp(log_coef_k - beta_k D_k)``.
+
+Convexity. ``D_k`` is jointly CONCAVE in ``(B_u,k, B_d,k, f_k)``: ``R_u``, ``R_d`` are concave,
+``f`` is linear, and ``(x, y, z) -> 1 / (1/x + 1/y + 1/z)`` is concave and nondecreasing.
+Both ``e(D)`` and ``exp(-beta D)`` are convex and decreasing in ``D``, so each uncapped cost
+is convex in the loop's resources. (In ``G`` the dynamic cost ``exp(-beta T / G)`` is not
+convex where ``D < n / ln 2``, but the composition with the concave ``D`` is: we never
+optimize over ``G``.) Hence the dynamic problem, and the stationary one for a fixed set of
+served loops, are convex with one or two linear coupling constraints.
+
+Method. For a fixed served set, a feasible-start primal-dual Newton method on the KKT system
+(Boyd & Vandenberghe, Alg. 10.2), vectorized over loops and over a batch of cells: each loop
+contributes a 2x2 (3x3 with CPU) Hessian block; the coupling enters through a 1x1 (2x2)
+Schur complement whose solution is the bandwidth (CPU) price. Backtracking keeps every
+iterate in the stable domain. It stops at Newton decrement ``lambda^2/2 <= 1e-13 f``.
+
+The penalty makes the stationary problem non-convex (which loops to give up is a choice).
+It is solved exactly by branch and bound over the set of given-up loops: any solution that
+gives up the set ``Z`` costs at least ``sum_{j not in Z} alone_j + sum_{j in Z} P_j``, where
+``alone_j`` is loop ``j``'s cost with the whole cell to itself. Sets are explored in
+increasing order of that bound, each solved exactly as a convex problem, until the bound
+reaches the incumbent: optimality is then proven. When penalties are large against the
+costs (the env's default), the root (serve every loop that can beat its penalty) is proven
+optimal at once. A cap on explored sets (``MAX_SUBSETS``) bounds the work; if it is ever
+reached, ``optimality_gap`` reports the proven distance to the optimum.
+"""
+
+from __future__ import annotations
+
+import heapq
+from collections.abc import Sequence
+from dataclasses import dataclass, fields, replace
+
+import numpy as np
+
+from baselines.p3 import inverse_rate_derivatives, solve_p3
+from sc3env.config import LoopConfig
+
+__all__ = ["JointProblem", "JointSolution", "bandwidth_for_task_bits", "solve_joint"]
+
+_LN2 = float(np.log(2.0))
+_ARMIJO = 0.1
+_NEWTON_TOL = 1e-13
+
+
+@dataclass(frozen=True)
+class JointProblem:
+    """One or a batch of cells: per-loop arrays of shape ``(N, K)`` (or ``(K,)``).
+
+    ``bandwidth_hz`` has shape ``(N,)`` (or scalar). ``cpu_hz`` is each loop's own CPU
+    ``(N, K)`` when ``cpu_shared`` is False, and the pool ``(N,)`` when True.
+    ``penalty`` (stationary) caps each loop's excess cost (``None``: no cap, ``inf``).
+    ``dynamic_log_coef`` (dynamic) is ``log(n |det M|^(1/n) |det A|^(2/n) N_i)`` per loop.
+    """
+
+    c_ul_hz: np.ndarray
+    c_dl_hz: np.ndarray
+    rho: np.ndarray
+    alpha_cycles_per_bit: np.ndarray
+    cycle_s: np.ndarray
+    n_state: np.ndarray
+    log2_det_a: np.ndarray
+    lqr_scale: np.ndarray
+    bandwidth_hz: np.ndarray
+    cpu_hz: np.ndarray
+    cpu_shared: bool = False
+    cost_mode: str = "stationary"
+    penalty: np.ndarray | None = None
+    dynamic_log_coef: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.cost_mode not in ("stationary", "dynamic"):
+            raise ValueError(f"cost_mode must be 'stationary' or 'dynamic', got {self.cost_mode!r}")
+        c_ul = np.atleast_1d(np.asarray(self.c_ul_hz, dtype=float))
+        batch = c_ul.ndim == 2
+        shape = c_ul.shape if batch else (1, c_ul.shape[0])
+        n = shape[0]
+
+        def per_loop(name: str, x: np.ndarray | float) -> np.ndarray:
+            a = np.broadcast_to(np.asarray(x, dtype=float), shape if batch else shape[1:])
+            a = a.reshape(shape).copy()
+            if not np.all(np.isfinite(a)):
+                raise ValueError(f"{name} must be finite")
+            return a
+
+        def per_cell(name: str, x: np.ndarray | float) -> np.ndarray:
+            a = np.asarray(x, dtype=float).reshape(-1)
+            a = np.broadcast_to(a, (n,)).copy()
+            if not np.all(np.isfinite(a)) or np.any(a <= 0):
+                raise ValueError(f"{name} must be finite and > 0")
+            return a
+
+        for name in ("c_ul_hz", "c_dl_hz", "rho", "alpha_cycles_per_bit", "cycle_s", "n_state"):
+            a = per_loop(name, getattr(self, name))
+            if np.any(a <= 0):
+                raise ValueError(f"{name} must be > 0")
+            object.__setattr__(self, name, a)
+        object.__setattr__(self, "log2_det_a", per_loop("log2_det_a", self.log2_det_a))
+        scale = per_loop("lqr_scale", self.lqr_scale)
+        if np.any(scale < 0):
+            raise ValueError("lqr_scale must be >= 0")
+        object.__setattr__(self, "lqr_scale", scale)
+        object.__setattr__(self, "bandwidth_hz", per_cell("bandwidth_hz", self.bandwidth_hz))
+        if self.cpu_shared:
+            object.__setattr__(self, "cpu_hz", per_cell("cpu_hz", self.cpu_hz))
+        else:
+            cpu = per_loop("cpu_hz", self.cpu_hz)
+            if np.any(cpu <= 0):
+                raise ValueError("cpu_hz must be > 0")
+            object.__setattr__(self, "cpu_hz", cpu)
+        pen = np.full(shape, np.inf) if self.penalty is None else np.asarray(self.penalty, float)
+        pen = np.broadcast_to(pen, shape if batch else shape[1:]).reshape(shape).copy()
+        if np.any(np.isnan(pen)) or np.any(pen <= 0):
+            raise ValueError("penalty must be > 0 (inf for none)")
+        object.__setattr__(self, "penalty", pen)
+        if self.cost_mode == "dynamic":
+            if self.dynamic_log_coef is None:
+                raise ValueError("dynamic_log_coef is required in dynamic cost mode")
+            object.__setattr__(
+                self, "dynamic_log_coef", per_loop("dynamic_log_coef", self.dynamic_log_coef)
+            )
+        object.__setattr__(self, "_batched", batch)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.c_ul_hz.shape
+
+    @classmethod
+    def from_loops(
+        cls,
+        loops: Sequence[LoopConfig],
+        *,
+        bandwidth_hz: float,
+        gain_ul: np.ndarray | None = None,
+        gain_dl: np.ndarray | None = None,
+        cpu_hz: float | np.ndarray | None = None,
+        cpu_shared: bool = False,
+        cost_mode: str = "stationary",
+        penalty: np.ndarray | float | None = None,
+        entropy_state: np.ndarray | None = None,
+    ) -> JointProblem:
+        """Build the problem of one cell from loop configs and (optionally) current gains.
+
+        ``gain_ul``/``gain_dl`` may carry leading batch dims ``(N, K)``; they default to the
+        loops' path-loss gains. ``entropy_state`` (dynamic mode) is each loop's ``N_i``.
+        """
+        arr = {
+            f: np.array([getattr(lp, f) for lp in loops], dtype=float)
+            for f in (
+                "power_ul_w",
+                "power_dl_w",
+                "noise_w_per_hz",
+                "rho",
+                "alpha_cycles_per_bit",
+                "cycle_s",
+                "n_state",
+                "log2_det_a",
+                "lqr_scale",
+                "det_m_root",
+                "noise_entropy_power",
+            )
+        }
+        g_u = np.array([lp.gain_ul for lp in loops]) if gain_ul is None else np.asarray(gain_ul)
+        g_d = np.array([lp.gain_dl for lp in loops]) if gain_dl is None else np.asarray(gain_dl)
+        if cpu_hz is None:
+            cpu_hz = np.array([lp.cpu_hz for lp in loops], dtype=float)
+        log_coef = None
+        if cost_mode == "dynamic":
+            ent = arr["noise_entropy_power"] if entropy_state is None else entropy_state
+            log_coef = (
+                np.log(arr["n_state"] * arr["det_m_root"] * np.asarray(ent))
+                + 2.0 * _LN2 * arr["log2_det_a"] / arr["n_state"]
+            )
+        return cls(
+            c_ul_hz=arr["power_ul_w"] * g_u / arr["noise_w_per_hz"],
+            c_dl_hz=arr["power_dl_w"] * g_d / arr["noise_w_per_hz"],
+            rho=arr["rho"],
+            alpha_cycles_per_bit=arr["alpha_cycles_per_bit"],
+            cycle_s=arr["cycle_s"],
+            n_state=arr["n_state"],
+            log2_det_a=arr["log2_det_a"],
+            lqr_scale=arr["lqr_scale"],
+            bandwidth_hz=np.asarray(bandwidth_hz, dtype=float),
+            cpu_hz=np.asarray(cpu_hz, dtype=float),
+            cpu_shared=cpu_shared,
+            cost_mode=cost_mode,
+            penalty=None if penalty is None else np.asarray(penalty, dtype=float),
+            dynamic_log_coef=log_coef,
+        )
+
+
+@dataclass(frozen=True)
+class JointSolution:
+    """Per-loop allocation of the joint optimum (shapes as the problem's)."""
+
+    bandwidth_ul_hz: np.ndarray
+    bandwidth_dl_hz: np.ndarray
+    cpu_hz: np.ndarray
+    task_bits: np.ndarray
+    cost: np.ndarray
+    """Per-loop cost as counted by the objective (capped excess, or dynamic excess)."""
+    served: np.ndarray
+    """Loops given resources (False: given up, costing their penalty)."""
+    objective: np.ndarray
+    """Sum of ``cost`` per cell."""
+    price_bandwidth_per_hz: np.ndarray
+    """Lagrange multiplier of the bandwidth constraint (cost per Hz)."""
+    price_cpu_per_hz: np.ndarray
+    optimality_gap: np.ndarray
+    """Proven bound on ``objective - optimum``; 0 when optimality is proven."""
+    newton_iterations: int
+
+
+# --------------------------------------------------------------------------------------
+# Per-loop evaluation in normalized variables x = (B_u / B_max, B_d / B_max[, f / f_max]).
+# --------------------------------------------------------------------------------------
+def _cost_of_d(prob: JointProblem, d: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Cost and its first two derivatives in D (inf where the loop is unstable)."""
+    beta = 2.0 * _LN2 / prob.n_state
+    if prob.cost_mode == "dynamic":
+        c = np.exp(prob.dynamic_log_coef - beta * d)
+        return c, -beta * c, beta * beta * c
+    margin = d - prob.log2_det_a
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        em = np.expm1(beta * np.maximum(margin, 0.0))
+        # Written in r = 1/(e^z - 1) so that huge margins give 0, not inf/inf.
+        r = 1.0 / em
+        s = prob.lqr_scale
+        c = np.where(margin > 0, s * r, np.inf)
+        c1 = -s * beta * (1.0 + r) * r
+        c2 = s * beta * beta * (1.0 + r) * (1.0 + 2.0 * r) * r
+    return c, c1, c2
+
+
+def _gamma(prob: JointProblem, y: np.ndarray | None) -> tuple[np.ndarray, ...]:
+    """Compute time per task bit ``alpha / (rho f)`` and (shared CPU) its y-derivatives."""
+    if not prob.cpu_shared:
+        g = prob.alpha_cycles_per_bit / (prob.rho * prob.cpu_hz)
+        return g, np.zeros_like(g), np.zeros_like(g)
+    f_tot = prob.cpu_hz[:, None]
+    k = prob.alpha_cycles_per_bit / (prob.rho * f_tot)
+    with np.errstate(divide="ignore"):
+        return k / y, -k / (y * y), 2.0 * k / y**3
+
+
+def _evaluate(prob: JointProblem, x: np.ndarray, *, derivatives: bool = True):
+    """Per-loop (cost, D, grad, Hess) at x of shape (N, K, p)."""
+    b = prob.bandwidth_hz[:, None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u, u1, u2 = inverse_rate_derivatives(x[..., 0] * b, prob.c_ul_hz, 1.0 / prob.rho)
+        v, v1, v2 = inverse_rate_derivatives(x[..., 1] * b, prob.c_dl_hz)
+    gam, gam1, gam2 = _gamma(prob, x[..., 2] if prob.cpu_shared else None)
+    g_tot = u + v + gam
+    t = prob.cycle_s
+    d = t / g_tot
+    c, c1, c2 = _cost_of_d(prob, d)
+    if not derivatives:
+        return c, d
+    grad_g = [u1 * b, v1 * b]
+    diag_g = [u2 * b * b, v2 * b * b]
+    if prob.cpu_shared:
+        grad_g.append(gam1)
+        diag_g.append(gam2)
+    grad_g = np.stack(grad_g, axis=-1)
+    diag_g = np.stack(diag_g, axis=-1)
+    # D = T/G: grad D = -T/G^2 grad G; Hess D = 2T/G^3 gG gG^T - T/G^2 diag(G'').
+    dd = -t / g_tot**2
+    grad = (c1 * dd)[..., None] * grad_g
+    coef_outer = c2 * (t * t / g_tot**4) + c1 * (2.0 * t / g_tot**3)
+    hess = coef_outer[..., None, None] * (grad_g[..., :, None] * grad_g[..., None, :])
+    p = grad_g.shape[-1]
+    idx = np.arange(p)
+    hess[..., idx, idx] += (-c1 * t / g_tot**2)[..., None] * diag_g
+    return c, d, grad, hess
+
+
+def _constraint_matrix(p: int) -> np.ndarray:
+    if p == 2:
+        return np.array([[1.0, 1.0]])
+    return np.array([[1.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _in_domain(prob: JointProblem, x: np.ndarray, served: np.ndarray) -> np.ndarray:
+    pos = np.all(x > 0, axis=-1)
+    return np.where(served, pos, True)
+
+
+def _newton(
+    prob: JointProblem, x: np.ndarray, served: np.ndarray, max_iter: int = 100
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """Feasible-start equality-constrained Newton over the served loops of each cell.
+
+    ``x`` must satisfy the coupling constraints with equality over served loops and lie in
+    the domain. Returns the optimum, the prices (N, m) in normalized units and the
+    iteration count.
+    """
+    p = x.shape[-1]
+    e = _constraint_matrix(p)
+    m = e.shape[0]
+    n_cells = x.shape[0]
+    nu = np.zeros((n_cells, m))
+    active = np.any(served, axis=1)
+    eye = np.eye(p)
+    it = 0
+    while it < max_iter:
+        it += 1
+        c, _, grad, hess = _evaluate(prob, x)
+        sm = served[..., None]
+        grad = np.where(sm, grad, 0.0)
+        hess = np.where(sm[..., None], hess, eye)
+        # A loop whose cost underflowed (margins of thousands of bits) has a zero Hessian:
+        # a relative-plus-tiny ridge keeps the block invertible (it then yields bandwidth).
+        ridge = 1e-12 * np.trace(hess, axis1=-2, axis2=-1) + 1e-300
+        hess = hess + ridge[..., None, None] * eye
+        hess = np.where(np.isfinite(hess).all(axis=(-2, -1))[..., None, None], hess, eye)
+        hinv = np.linalg.inv(hess)
+        hinv_et = hinv @ e.T  # (N, K, p, m)
+        schur = np.einsum("ip,nkpj->nkij", e, hinv_et)
+        schur = np.where(served[..., None, None], schur, 0.0).sum(axis=1)  # (N, m, m)
+        rhs = np.einsum("nkpj,nkp->nkj", hinv_et, grad)
+        rhs = np.where(served[..., None], rhs, 0.0).sum(axis=1)  # (N, m)
+        # Cells without any served loop have a zero Schur block: keep them inert.
+        schur = np.where(active[:, None, None], schur, np.eye(m))
+        nu_new = -np.linalg.solve(schur, rhs[..., None])[..., 0]
+        step = -np.einsum("nkpq,nkq->nkp", hinv, grad + nu_new[:, None, :] @ e)
+        step = np.where(sm, step, 0.0)
+        decrement = -np.einsum("nkp,nkp->n", grad, step)
+        f0 = np.where(served, c, 0.0).sum(axis=1)
+        converged = (decrement <= 2.0 * _NEWTON_TOL * np.abs(f0)) | ~active
+        nu = np.where(converged[:, None], nu, nu_new)
+        if np.all(converged):
+            nu = np.where(active[:, None], nu_new, nu)
+            break
+        t = np.where(converged, 0.0, 1.0)
+        for _ in range(60):
+            x_try = x + t[:, None, None] * step
+            c_try, _ = _evaluate(prob, x_try, derivatives=False)
+            ok_dom = np.all(_in_domain(prob, x_try, served), axis=1)
+            f_try = np.where(served, c_try, 0.0).sum(axis=1)
+            ok = ok_dom & np.isfinite(f_try) & (f_try <= f0 - _ARMIJO * t * decrement)
+            ok |= t == 0
+            if np.all(ok):
+                break
+            t = np.where(ok, t, 0.5 * t)
+        else:
+            t = np.where(ok, t, 0.0)
+        x = x + t[:, None, None] * step
+    return x, nu, it
+
+
+# --------------------------------------------------------------------------------------
+# Bandwidth needed for a task-bit target.
+# --------------------------------------------------------------------------------------
+def bandwidth_for_task_bits(
+    c_ul_hz: np.ndarray,
+    c_dl_hz: np.ndarray,
+    rho: np.ndarray,
+    gamma_s_per_bit: np.ndarray,
+    cycle_s: np.ndarray,
+    task_bits: np.ndarray,
+    *,
+    max_iter: int = 80,
+) -> np.ndarray:
+    """Smallest total bandwidth ``W`` whose optimal split gives ``D*(W) >= task_bits``.
+
+    Solves ``F*(W) = T / D - gamma`` for the (P3) value ``F*``, which is convex and
+    decreasing in ``W`` with limit ``ln 2 (1/(rho c_u) + 1/c_d)``; ``inf`` where the target is
+    below that limit (no bandwidth suffices). Safeguarded Newton on ``log F*`` in ``log W``.
+    """
+    c_u, c_d, rho, gam, t, d = np.broadcast_arrays(
+        *(
+            np.asarray(a, dtype=float)
+            for a in (c_ul_hz, c_dl_hz, rho, gamma_s_per_bit, cycle_s, task_bits)
+        )
+    )
+    target = t / np.maximum(d, 1e-300) - gam
+    limit = _LN2 * (1.0 / (rho * c_u) + 1.0 / c_d)
+    possible = target > limit * (1.0 + 1e-12)
+    out = np.full(c_u.shape, np.inf)
+    if not np.any(possible):
+        return out
+    c_u, c_d, rho, target = (a[possible] for a in (c_u, c_d, rho, target))
+    log_target = np.log(target)
+    # Bracket in s = log W: F*(W) decreases from inf to the limit.
+    s = np.log(np.maximum(c_u, c_d))
+    lo = np.full(s.shape, -np.inf)
+    hi = np.full(s.shape, np.inf)
+    x0 = None
+    for _ in range(max_iter):
+        w = np.exp(s)
+        sol = solve_p3(c_u, c_d, rho, w, x0=x0)
+        x0 = sol.bandwidth_ul_hz / w
+        psi = np.log(sol.objective_s_per_bit) - log_target
+        lo = np.where(psi > 0, s, lo)
+        hi = np.where(psi < 0, s, hi)
+        dpsi = w * sol.marginal_s_per_bit_per_hz / sol.objective_s_per_bit
+        # Newton in log W, at most a factor e^4 per step (keeps W finite while bracketing).
+        s_new = s - np.clip(psi / dpsi, -4.0, 4.0)
+        bracketed = np.isfinite(lo) & np.isfinite(hi)
+        bisect = 0.5 * (lo + hi)
+        outside = ~((s_new > lo) & (s_new < hi)) | ~np.isfinite(s_new)
+        s_new = np.where(
+            outside, np.where(bracketed, bisect, np.where(np.isfinite(lo), s + 2.0, s - 2.0)), s_new
+        )
+        done = np.abs(s_new - s) <= 1e-13 * np.maximum(1.0, np.abs(s))
+        s = s_new
+        if np.all(done):
+            break
+    out[possible] = np.exp(s)
+    return out
+
+
+def _penalty_task_bits(prob: JointProblem) -> np.ndarray:
+    """Task bits at which the stationary excess cost equals the penalty (``a`` if none)."""
+    with np.errstate(divide="ignore"):
+        z = np.log1p(prob.lqr_scale / prob.penalty)
+    return prob.log2_det_a + prob.n_state / (2.0 * _LN2) * z
+
+
+# --------------------------------------------------------------------------------------
+# The solver.
+# --------------------------------------------------------------------------------------
+MAX_SUBSETS = 256
+"""Branch and bound explores at most this many served sets per cell (see solve_joint)."""
+
+
+def _split_point(prob: JointProblem, served: np.ndarray, w: np.ndarray, y: np.ndarray | None):
+    """x for per-loop total bandwidths ``w`` (Hz), split optimally by (P3)."""
+    b = prob.bandwidth_hz[:, None]
+    sol = solve_p3(prob.c_ul_hz, prob.c_dl_hz, prob.rho, np.where(served, np.maximum(w, 1e-300), b))
+    parts = [
+        np.where(served, sol.bandwidth_ul_hz / b, 0.0),
+        np.where(served, sol.bandwidth_dl_hz / b, 0.0),
+    ]
+    if prob.cpu_shared:
+        parts.append(np.where(served, y, 0.0))
+    return np.stack(parts, axis=-1)
+
+
+def _required_bandwidth(prob: JointProblem, y: np.ndarray | None) -> np.ndarray:
+    """Bandwidth each loop needs to beat its penalty (or to be stable, without one)."""
+    gam = _gamma(prob, y)[0]
+    d_req = _penalty_task_bits(prob)
+    # Strictly inside: the stable domain is open (D > a) and the cap is tight at D_P.
+    d_req = d_req + 1e-9 * np.maximum(1.0, np.abs(d_req))
+    return bandwidth_for_task_bits(prob.c_ul_hz, prob.c_dl_hz, prob.rho, gam, prob.cycle_s, d_req)
+
+
+def _greedy_served(w_req: np.ndarray, bandwidth: np.ndarray, allowed: np.ndarray) -> np.ndarray:
+    """Serve loops by ascending required bandwidth while they fit (the most loops)."""
+    req = np.where(allowed, w_req, np.inf)
+    order = np.argsort(req, axis=1)
+    sorted_req = np.take_along_axis(req, order, axis=1)
+    fits = np.cumsum(sorted_req, axis=1) < bandwidth[:, None] * (1.0 - 1e-9)
+    served = np.zeros_like(fits)
+    np.put_along_axis(served, order, fits, axis=1)
+    return served
+
+
+def _cpu_share(prob: JointProblem, served: np.ndarray) -> np.ndarray | None:
+    if not prob.cpu_shared:
+        return None
+    return np.where(served, 1.0 / np.maximum(served.sum(axis=1, keepdims=True), 1), 0.0)
+
+
+def _solve_served(prob: JointProblem, served: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Convex solve for given served sets. Start: equal shares if every served loop is then
+    inside its domain, else the bandwidth each needs plus an equal part of the rest."""
+    y = _cpu_share(prob, served)
+    n_served = np.maximum(served.sum(axis=1, keepdims=True), 1)
+    b = prob.bandwidth_hz[:, None]
+    x0 = _split_point(prob, served, np.broadcast_to(b / n_served, prob.shape), y)
+    if prob.cost_mode == "stationary":
+        _, d0 = _evaluate(prob, x0, derivatives=False)
+        need = _penalty_task_bits(prob)
+        bad = served & ~(d0 > need + 1e-9 * np.maximum(1.0, np.abs(need)))
+        rows = np.any(bad, axis=1)
+        if np.any(rows):
+            w_req = _required_bandwidth(prob, y)
+            req = np.where(served & np.isfinite(w_req), w_req, 0.0)
+            spare = (b[:, 0] - req.sum(axis=1))[:, None] / n_served
+            x1 = _split_point(prob, served, req + spare, y)
+            x0 = np.where(rows[:, None, None], x1, x0)
+    return _newton(prob, x0, served)
+
+
+def _objective(prob: JointProblem, x: np.ndarray, served: np.ndarray) -> tuple[np.ndarray, ...]:
+    c, d = _evaluate(prob, x, derivatives=False)
+    if np.all(np.isfinite(prob.penalty)):
+        cost = np.where(served, np.minimum(c, prob.penalty), prob.penalty)
+    else:
+        # Without a cap the objective is over the served loops (the most that fit).
+        cost = np.where(served, c, 0.0)
+    return cost, np.where(served, d, 0.0)
+
+
+def _repeat_cells(prob: JointProblem, idx: np.ndarray) -> JointProblem:
+    """The problem restricted to (or repeating) cells ``idx``, for batched sub-solves."""
+    kw = {
+        f: getattr(prob, f)[idx]
+        for f in (
+            "c_ul_hz",
+            "c_dl_hz",
+            "rho",
+            "alpha_cycles_per_bit",
+            "cycle_s",
+            "n_state",
+            "log2_det_a",
+            "lqr_scale",
+            "penalty",
+            "cpu_hz",
+            "bandwidth_hz",
+        )
+    }
+    if prob.dynamic_log_coef is not None:
+        kw["dynamic_log_coef"] = prob.dynamic_log_coef[idx]
+    return replace(prob, **kw)
+
+
+ENUMERATE_MAX_K = 8
+"""Cells of at most this many loops whose root is not proven optimal are settled by
+enumerating every served set in one batched solve (2^K convex problems)."""
+
+
+def _enumerate_served(prob: JointProblem, allowed: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Exact served set by exhaustion over the subsets of the allowed loops."""
+    n, k = prob.shape
+    subsets = ((np.arange(2**k)[:, None] >> np.arange(k)) & 1).astype(bool)  # (S, K)
+    cells = np.repeat(np.arange(n), len(subsets))
+    served = np.tile(subsets, (n, 1)) & allowed[cells]
+    big = _repeat_cells(prob, cells)
+    x, nu, it = _solve_served(big, served)
+    cost, _ = _objective(big, x, served)
+    val = cost.sum(axis=1).reshape(n, len(subsets))
+    pick = np.arange(n) * len(subsets) + np.argmin(val, axis=1)
+    return x[pick], nu[pick], served[pick], it
+
+
+def _alone_cost(prob: JointProblem) -> np.ndarray:
+    """Each loop's cost with the whole cell to itself: a lower bound on its cost anywhere."""
+    everything = np.ones(prob.shape, dtype=bool)
+    x = _split_point(
+        prob,
+        everything,
+        np.broadcast_to(prob.bandwidth_hz[:, None], prob.shape),
+        np.ones(prob.shape) if prob.cpu_shared else None,
+    )
+    return _evaluate(prob, x, derivatives=False)[0]
+
+
+def _branch_and_bound(
+    prob: JointProblem,
+    allowed: np.ndarray,
+    alone: np.ndarray,
+    x: np.ndarray,
+    nu: np.ndarray,
+    served: np.ndarray,
+    best: np.ndarray,
+    it: int,
+) -> tuple[np.ndarray, ...]:
+    """Best-first search over the set of dropped loops, per open cell.
+
+    Any solution that drops the set ``Z`` of allowed loops costs at least
+    ``base + sum_{j in Z} d_j`` with ``base = sum_allowed alone_j + sum_not_allowed P_j`` and
+    ``d_j = P_j - alone_j > 0``. Sets ``Z`` are generated in increasing order of that bound
+    (the classic successor rule on sorted weights); each is solved exactly (convex) until
+    the next bound reaches the incumbent, which proves optimality, or ``MAX_SUBSETS`` sets
+    have been tried, in which case ``best - next bound`` is the proven gap.
+    """
+    n = prob.shape[0]
+    gap = np.zeros(n)
+    pen = prob.penalty
+    base = np.where(allowed, alone, pen).sum(axis=1)
+    d = np.where(allowed, pen - alone, np.inf)
+    for cell in range(n):
+        order = np.argsort(d[cell])
+        w = d[cell][order]
+        m = int(np.isfinite(w).sum())
+        if m == 0:
+            continue
+        sub = _repeat_cells(prob, np.array([cell]))
+        # Heap of (bound, last index in `order`, dropped indices).
+        heap: list[tuple[float, int, tuple[int, ...]]] = [(base[cell], -1, ())]
+        tried = 0
+        next_bound = np.inf
+        while heap:
+            bound, last, dropped = heapq.heappop(heap)
+            if bound >= best[cell] * (1.0 - 1e-12):
+                next_bound = bound
+                break
+            if tried >= MAX_SUBSETS:
+                next_bound = bound
+                break
+            if last + 1 < m:
+                heapq.heappush(heap, (bound + w[last + 1], last + 1, (*dropped, last + 1)))
+                if last >= 0:
+                    swapped = (*dropped[:-1], last + 1)
+                    heapq.heappush(heap, (bound - w[last] + w[last + 1], last + 1, swapped))
+            cand = allowed[cell].copy()
+            cand[order[list(dropped)]] = False
+            if np.array_equal(cand, served[cell]) or not np.any(cand):
+                continue
+            tried += 1
+            xc, nuc, itc = _solve_served(sub, cand[None])
+            it += itc
+            cost, _ = _objective(sub, xc, cand[None])
+            if not np.all(np.isfinite(cost)):
+                continue
+            val = cost.sum()
+            if val < best[cell]:
+                best[cell] = val
+                x[cell], nu[cell], served[cell] = xc[0], nuc[0], cand
+        gap[cell] = max(0.0, best[cell] - next_bound) if np.isfinite(next_bound) else 0.0
+        if not heap and np.isinf(next_bound):
+            gap[cell] = 0.0
+    return x, nu, served, gap, it
+
+
+def solve_joint(prob: JointProblem) -> JointSolution:
+    """Joint optimum of the problem in the module docstring, with a proof of optimality.
+
+    1. ``allowed``: loops whose cost with the whole cell (and all the CPU) to themselves is
+       below their penalty; the others are never worth serving.
+    2. Root: serve all allowed loops if they fit together, else the most that fit (ascending
+       required bandwidth); solve that convex problem by Newton.
+    3. Stationary mode with penalties: branch and bound over the dropped set, with the bound
+       of :func:`_branch_and_bound`. In the common case (penalties large against the
+       costs) the root bound already proves the root optimal and nothing more is solved.
+       ``optimality_gap`` is 0 when proven, else the proven distance to the optimum.
+    Dynamic mode and the uncapped stationary mode are convex for the served set: step 2 only.
+    """
+    n, k = prob.shape
+    it = 0
+    if prob.cost_mode == "dynamic":
+        served = np.ones((n, k), dtype=bool)
+        x, nu, it = _solve_served(prob, served)
+        cost, d = _objective(prob, x, served)
+        gap = np.zeros(n)
+    else:
+        alone = _alone_cost(prob)
+        allowed = alone < prob.penalty
+        n_allowed = np.maximum(allowed.sum(axis=1, keepdims=True), 1)
+        served = allowed.copy()
+        # Do all allowed loops fit? Equal shares tell at once in the common case.
+        x_try = _split_point(
+            prob,
+            served,
+            np.broadcast_to(prob.bandwidth_hz[:, None] / n_allowed, prob.shape),
+            _cpu_share(prob, served),
+        )
+        _, d_try = _evaluate(prob, x_try, derivatives=False)
+        need = _penalty_task_bits(prob)
+        doubt = np.any(allowed & ~(d_try > need), axis=1)
+        if np.any(doubt):
+            w_req = _required_bandwidth(prob, _cpu_share(prob, served))
+            greedy = _greedy_served(w_req, prob.bandwidth_hz, allowed)
+            served = np.where(doubt[:, None], greedy, served)
+        x, nu, it = _solve_served(prob, served)
+        cost, d = _objective(prob, x, served)
+        gap = np.zeros(n)
+        if np.all(np.isfinite(prob.penalty)):
+            best = cost.sum(axis=1)
+            base = np.where(allowed, alone, prob.penalty).sum(axis=1)
+            d_min = np.where(allowed & served, prob.penalty - alone, np.inf).min(axis=1)
+            proven = (served == allowed).all(axis=1) & (base + d_min >= best * (1.0 - 1e-12))
+            open_cells = np.flatnonzero(~proven)
+            if open_cells.size and k <= ENUMERATE_MAX_K:
+                xs, nus, ss, it_e = _enumerate_served(
+                    _repeat_cells(prob, open_cells), allowed[open_cells]
+                )
+                x[open_cells], nu[open_cells], served[open_cells] = xs, nus, ss
+                it += it_e
+                cost, d = _objective(prob, x, served)
+            elif open_cells.size:
+                xs, nus, ss, gs, it_bb = _branch_and_bound(
+                    _repeat_cells(prob, open_cells),
+                    allowed[open_cells],
+                    alone[open_cells],
+                    x[open_cells].copy(),
+                    nu[open_cells].copy(),
+                    served[open_cells].copy(),
+                    best[open_cells].copy(),
+                    0,
+                )
+                x[open_cells], nu[open_cells], served[open_cells] = xs, nus, ss
+                gap[open_cells] = gs
+                it += it_bb
+                cost, d = _objective(prob, x, served)
+    obj = cost.sum(axis=1)
+    b = prob.bandwidth_hz[:, None]
+    if prob.cpu_shared:
+        cpu = np.where(served, x[..., 2], 0.0) * prob.cpu_hz[:, None]
+        price_cpu = nu[:, 1] / prob.cpu_hz
+    else:
+        cpu = prob.cpu_hz.copy()
+        price_cpu = np.zeros(n)
+    sol = JointSolution(
+        bandwidth_ul_hz=x[..., 0] * b,
+        bandwidth_dl_hz=x[..., 1] * b,
+        cpu_hz=cpu,
+        task_bits=d,
+        cost=cost,
+        served=served,
+        objective=obj,
+        price_bandwidth_per_hz=nu[:, 0] / prob.bandwidth_hz,
+        price_cpu_per_hz=price_cpu,
+        optimality_gap=gap,
+        newton_iterations=it,
+    )
+    if not prob._batched:
+        sol = replace(
+            sol,
+            **{
+                f.name: getattr(sol, f.name)[0]
+                for f in fields(sol)
+                if isinstance(getattr(sol, f.name), np.ndarray)
+            },
+        )
+    return sol

@@ -1,0 +1,1 @@
+"""Evaluation and reproduction scripts (run through ``evaluate.py``)."""
