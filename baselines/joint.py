@@ -57,7 +57,7 @@ __all__ = ["JointProblem", "JointSolution", "bandwidth_for_task_bits", "solve_jo
 
 _LN2 = float(np.log(2.0))
 _ARMIJO = 0.1
-_NEWTON_TOL = 1e-13
+_NEWTON_TOL = 1e-15
 
 
 @dataclass(frozen=True)
@@ -125,7 +125,7 @@ class JointProblem:
             if np.any(cpu <= 0):
                 raise ValueError("cpu_hz must be > 0")
             object.__setattr__(self, "cpu_hz", cpu)
-        pen = np.full(shape, np.inf) if self.penalty is None else np.asarray(self.penalty, float)
+        pen = np.inf if self.penalty is None else np.asarray(self.penalty, float)
         pen = np.broadcast_to(pen, shape if batch else shape[1:]).reshape(shape).copy()
         if np.any(np.isnan(pen)) or np.any(pen <= 0):
             raise ValueError("penalty must be > 0 (inf for none)")
@@ -317,6 +317,7 @@ def _newton(
     n_cells = x.shape[0]
     nu = np.zeros((n_cells, m))
     active = np.any(served, axis=1)
+    done = ~active
     eye = np.eye(p)
     it = 0
     while it < max_iter:
@@ -343,25 +344,48 @@ def _newton(
         step = np.where(sm, step, 0.0)
         decrement = -np.einsum("nkp,nkp->n", grad, step)
         f0 = np.where(served, c, 0.0).sum(axis=1)
-        converged = (decrement <= 2.0 * _NEWTON_TOL * np.abs(f0)) | ~active
-        nu = np.where(converged[:, None], nu, nu_new)
-        if np.all(converged):
-            nu = np.where(active[:, None], nu_new, nu)
+        # A start outside the domain (a served set that does not fit) cannot move: stop it.
+        newly = ((decrement <= 2.0 * _NEWTON_TOL * np.abs(f0)) | ~np.isfinite(f0)) & ~done
+        if np.any(newly):
+            # Polish: one more full Newton step squares the (already tiny) KKT residual;
+            # keep it where it stays in the domain and does not raise f beyond rounding.
+            x_pol = x + step
+            c_pol, _ = _evaluate(prob, x_pol, derivatives=False)
+            f_pol = np.where(served, c_pol, 0.0).sum(axis=1)
+            ok_pol = (
+                newly
+                & np.all(_in_domain(prob, x_pol, served), axis=1)
+                & (f_pol <= f0 + 1e-14 * np.abs(f0))
+            )
+            x = np.where(ok_pol[:, None, None], x_pol, x)
+            nu = np.where(newly[:, None], nu_new, nu)
+            done |= newly
+        if np.all(done):
             break
-        t = np.where(converged, 0.0, 1.0)
+        t = np.where(done, 0.0, 1.0)
         for _ in range(60):
             x_try = x + t[:, None, None] * step
             c_try, _ = _evaluate(prob, x_try, derivatives=False)
             ok_dom = np.all(_in_domain(prob, x_try, served), axis=1)
             f_try = np.where(served, c_try, 0.0).sum(axis=1)
-            ok = ok_dom & np.isfinite(f_try) & (f_try <= f0 - _ARMIJO * t * decrement)
+            # Near the optimum f changes at rounding level, where Armijo cannot tell: take
+            # the full (quadratically convergent) step if f does not rise beyond rounding.
+            near = decrement <= 1e-10 * np.abs(f0)
+            armijo = f_try <= f0 - _ARMIJO * t * decrement
+            rounding = near & (f_try <= f0 + 1e-13 * np.abs(f0))
+            ok = ok_dom & np.isfinite(f_try) & (armijo | rounding)
             ok |= t == 0
             if np.all(ok):
                 break
             t = np.where(ok, t, 0.5 * t)
-        else:
-            t = np.where(ok, t, 0.0)
+        # No acceptable step at all: the cell is at its optimum to rounding.
+        stalled = ~ok | (t == 0)
+        nu = np.where((stalled & ~done)[:, None], nu_new, nu)
+        done |= stalled
+        t = np.where(ok, t, 0.0)
         x = x + t[:, None, None] * step
+    else:
+        nu = np.where(done[:, None], nu, nu_new)
     return x, nu, it
 
 
@@ -480,9 +504,12 @@ def _cpu_share(prob: JointProblem, served: np.ndarray) -> np.ndarray | None:
     return np.where(served, 1.0 / np.maximum(served.sum(axis=1, keepdims=True), 1), 0.0)
 
 
-def _solve_served(prob: JointProblem, served: np.ndarray) -> tuple[np.ndarray, ...]:
+def _solve_served(
+    prob: JointProblem, served: np.ndarray, w_req: np.ndarray | None = None
+) -> tuple[np.ndarray, ...]:
     """Convex solve for given served sets. Start: equal shares if every served loop is then
-    inside its domain, else the bandwidth each needs plus an equal part of the rest."""
+    inside its domain, else the bandwidth each needs plus an equal part of the rest
+    (``w_req``, computed here unless given for the same CPU shares)."""
     y = _cpu_share(prob, served)
     n_served = np.maximum(served.sum(axis=1, keepdims=True), 1)
     b = prob.bandwidth_hz[:, None]
@@ -493,7 +520,8 @@ def _solve_served(prob: JointProblem, served: np.ndarray) -> tuple[np.ndarray, .
         bad = served & ~(d0 > need + 1e-9 * np.maximum(1.0, np.abs(need)))
         rows = np.any(bad, axis=1)
         if np.any(rows):
-            w_req = _required_bandwidth(prob, y)
+            if w_req is None:
+                w_req = _required_bandwidth(prob, y)
             req = np.where(served & np.isfinite(w_req), w_req, 0.0)
             spare = (b[:, 0] - req.sum(axis=1))[:, None] / n_served
             x1 = _split_point(prob, served, req + spare, y)
@@ -634,6 +662,17 @@ def _branch_and_bound(
 
 
 def solve_joint(prob: JointProblem) -> JointSolution:
+    # Unserved loops are evaluated at zero bandwidth (inf/nan there are masked out) and
+    # huge margins underflow: silence those, then check the served results are finite.
+    with np.errstate(all="ignore"):
+        sol = _solve_joint(prob)
+    bad = sol.served & ~(np.isfinite(sol.bandwidth_ul_hz) & np.isfinite(sol.bandwidth_dl_hz))
+    if np.any(bad) or not np.all(np.isfinite(sol.objective)):
+        raise RuntimeError("joint solver produced a non-finite allocation; please report")
+    return sol
+
+
+def _solve_joint(prob: JointProblem) -> JointSolution:
     """Joint optimum of the problem in the module docstring, with a proof of optimality.
 
     1. ``allowed``: loops whose cost with the whole cell (and all the CPU) to themselves is
@@ -668,11 +707,14 @@ def solve_joint(prob: JointProblem) -> JointSolution:
         _, d_try = _evaluate(prob, x_try, derivatives=False)
         need = _penalty_task_bits(prob)
         doubt = np.any(allowed & ~(d_try > need), axis=1)
+        w_req = None
         if np.any(doubt):
             w_req = _required_bandwidth(prob, _cpu_share(prob, served))
             greedy = _greedy_served(w_req, prob.bandwidth_hz, allowed)
             served = np.where(doubt[:, None], greedy, served)
-        x, nu, it = _solve_served(prob, served)
+            if prob.cpu_shared:
+                w_req = None  # CPU shares changed with the served set
+        x, nu, it = _solve_served(prob, served, w_req)
         cost, d = _objective(prob, x, served)
         gap = np.zeros(n)
         if np.all(np.isfinite(prob.penalty)):
