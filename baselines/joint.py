@@ -452,8 +452,13 @@ def bandwidth_for_task_bits(
 
 
 def _penalty_task_bits(prob: JointProblem) -> np.ndarray:
-    """Task bits at which the stationary excess cost equals the penalty (``a`` if none)."""
+    """Task bits at which the cost equals the penalty: stationary ``a + n/(2 ln 2)
+    log(1 + s/P)`` (``a``, the stability edge, without a penalty); dynamic
+    ``(log_coef - log P) / beta`` (``-inf`` without one: every D is fine)."""
     with np.errstate(divide="ignore"):
+        if prob.cost_mode == "dynamic":
+            beta = 2.0 * _LN2 / prob.n_state
+            return (prob.dynamic_log_coef - np.log(prob.penalty)) / beta
         z = np.log1p(prob.lqr_scale / prob.penalty)
     return prob.log2_det_a + prob.n_state / (2.0 * _LN2) * z
 
@@ -514,9 +519,9 @@ def _solve_served(
     n_served = np.maximum(served.sum(axis=1, keepdims=True), 1)
     b = prob.bandwidth_hz[:, None]
     x0 = _split_point(prob, served, np.broadcast_to(b / n_served, prob.shape), y)
-    if prob.cost_mode == "stationary":
+    need = _penalty_task_bits(prob)
+    if np.any(np.isfinite(need)):
         _, d0 = _evaluate(prob, x0, derivatives=False)
-        need = _penalty_task_bits(prob)
         bad = served & ~(d0 > need + 1e-9 * np.maximum(1.0, np.abs(need)))
         rows = np.any(bad, axis=1)
         if np.any(rows):
@@ -683,68 +688,63 @@ def _solve_joint(prob: JointProblem) -> JointSolution:
        of :func:`_branch_and_bound`. In the common case (penalties large against the
        costs) the root bound already proves the root optimal and nothing more is solved.
        ``optimality_gap`` is 0 when proven, else the proven distance to the optimum.
-    Dynamic mode and the uncapped stationary mode are convex for the served set: step 2 only.
+    Both cost modes take this path (the env caps the dynamic excess at the same penalty);
+    without penalties the problem is convex for the served set and step 2 is all.
     """
     n, k = prob.shape
     it = 0
-    if prob.cost_mode == "dynamic":
-        served = np.ones((n, k), dtype=bool)
-        x, nu, it = _solve_served(prob, served)
-        cost, d = _objective(prob, x, served)
-        gap = np.zeros(n)
-    else:
-        alone = _alone_cost(prob)
-        allowed = alone < prob.penalty
-        n_allowed = np.maximum(allowed.sum(axis=1, keepdims=True), 1)
-        served = allowed.copy()
-        # Do all allowed loops fit? Equal shares tell at once in the common case.
-        x_try = _split_point(
-            prob,
-            served,
-            np.broadcast_to(prob.bandwidth_hz[:, None] / n_allowed, prob.shape),
-            _cpu_share(prob, served),
-        )
-        _, d_try = _evaluate(prob, x_try, derivatives=False)
-        need = _penalty_task_bits(prob)
-        doubt = np.any(allowed & ~(d_try > need), axis=1)
-        w_req = None
-        if np.any(doubt):
-            w_req = _required_bandwidth(prob, _cpu_share(prob, served))
-            greedy = _greedy_served(w_req, prob.bandwidth_hz, allowed)
-            served = np.where(doubt[:, None], greedy, served)
-            if prob.cpu_shared:
-                w_req = None  # CPU shares changed with the served set
-        x, nu, it = _solve_served(prob, served, w_req)
-        cost, d = _objective(prob, x, served)
-        gap = np.zeros(n)
-        if np.all(np.isfinite(prob.penalty)):
-            best = cost.sum(axis=1)
-            base = np.where(allowed, alone, prob.penalty).sum(axis=1)
-            d_min = np.where(allowed & served, prob.penalty - alone, np.inf).min(axis=1)
-            proven = (served == allowed).all(axis=1) & (base + d_min >= best * (1.0 - 1e-12))
-            open_cells = np.flatnonzero(~proven)
-            if open_cells.size and k <= ENUMERATE_MAX_K:
-                xs, nus, ss, it_e = _enumerate_served(
-                    _repeat_cells(prob, open_cells), allowed[open_cells]
-                )
-                x[open_cells], nu[open_cells], served[open_cells] = xs, nus, ss
-                it += it_e
-                cost, d = _objective(prob, x, served)
-            elif open_cells.size:
-                xs, nus, ss, gs, it_bb = _branch_and_bound(
-                    _repeat_cells(prob, open_cells),
-                    allowed[open_cells],
-                    alone[open_cells],
-                    x[open_cells].copy(),
-                    nu[open_cells].copy(),
-                    served[open_cells].copy(),
-                    best[open_cells].copy(),
-                    0,
-                )
-                x[open_cells], nu[open_cells], served[open_cells] = xs, nus, ss
-                gap[open_cells] = gs
-                it += it_bb
-                cost, d = _objective(prob, x, served)
+    alone = _alone_cost(prob)
+    allowed = alone < prob.penalty
+    n_allowed = np.maximum(allowed.sum(axis=1, keepdims=True), 1)
+    served = allowed.copy()
+    # Do all allowed loops fit? Equal shares tell at once in the common case.
+    x_try = _split_point(
+        prob,
+        served,
+        np.broadcast_to(prob.bandwidth_hz[:, None] / n_allowed, prob.shape),
+        _cpu_share(prob, served),
+    )
+    _, d_try = _evaluate(prob, x_try, derivatives=False)
+    need = _penalty_task_bits(prob)
+    doubt = np.any(allowed & ~(d_try > need), axis=1)
+    w_req = None
+    if np.any(doubt):
+        w_req = _required_bandwidth(prob, _cpu_share(prob, served))
+        greedy = _greedy_served(w_req, prob.bandwidth_hz, allowed)
+        served = np.where(doubt[:, None], greedy, served)
+        if prob.cpu_shared:
+            w_req = None  # CPU shares changed with the served set
+    x, nu, it = _solve_served(prob, served, w_req)
+    cost, d = _objective(prob, x, served)
+    gap = np.zeros(n)
+    if np.all(np.isfinite(prob.penalty)):
+        best = cost.sum(axis=1)
+        base = np.where(allowed, alone, prob.penalty).sum(axis=1)
+        d_min = np.where(allowed & served, prob.penalty - alone, np.inf).min(axis=1)
+        proven = (served == allowed).all(axis=1) & (base + d_min >= best * (1.0 - 1e-12))
+        open_cells = np.flatnonzero(~proven)
+        if open_cells.size and k <= ENUMERATE_MAX_K:
+            xs, nus, ss, it_e = _enumerate_served(
+                _repeat_cells(prob, open_cells), allowed[open_cells]
+            )
+            x[open_cells], nu[open_cells], served[open_cells] = xs, nus, ss
+            it += it_e
+            cost, d = _objective(prob, x, served)
+        elif open_cells.size:
+            xs, nus, ss, gs, it_bb = _branch_and_bound(
+                _repeat_cells(prob, open_cells),
+                allowed[open_cells],
+                alone[open_cells],
+                x[open_cells].copy(),
+                nu[open_cells].copy(),
+                served[open_cells].copy(),
+                best[open_cells].copy(),
+                0,
+            )
+            x[open_cells], nu[open_cells], served[open_cells] = xs, nus, ss
+            gap[open_cells] = gs
+            it += it_bb
+            cost, d = _objective(prob, x, served)
     obj = cost.sum(axis=1)
     b = prob.bandwidth_hz[:, None]
     if prob.cpu_shared:
