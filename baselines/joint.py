@@ -598,7 +598,7 @@ def _alone_cost(prob: JointProblem) -> np.ndarray:
     return _evaluate(prob, x, derivatives=False)[0]
 
 
-def _branch_and_bound(
+def _drop_bounds(
     prob: JointProblem,
     allowed: np.ndarray,
     alone: np.ndarray,
@@ -606,48 +606,82 @@ def _branch_and_bound(
     nu: np.ndarray,
     served: np.ndarray,
     best: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(base, d)`` with: any solution that gives up the set ``Z`` of allowed loops costs at
+    least ``base + sum_{j in Z} d_j``.
+
+    Tangent bound (when the root serves every allowed loop): each cost is convex in its
+    resources, so ``c_k(r_k) >= c_k(r*_k) - nu^T (r_k - r*_k)`` at the root optimum ``r*``,
+    whose gradients are ``-nu`` (KKT). Giving up ``Z`` frees ``sum_{j in Z} r*_j``, so the
+    others cost at least their root cost minus ``nu^T`` that: ``base = best_root``,
+    ``d_j = P_j - c*_j - nu^T r*_j`` (may be negative). Otherwise the cruder bound
+    ``base = sum_allowed alone_j + sum_not_allowed P_j``, ``d_j = P_j - alone_j > 0``.
+    """
+    pen = prob.penalty
+    c, _ = _evaluate(prob, x, derivatives=False)
+    e = _constraint_matrix(x.shape[-1])
+    priced = np.where(served, c, 0.0) + np.einsum("nkp,mp,nm->nk", x, e, np.maximum(nu, 0.0))
+    tangent = (served == allowed).all(axis=1)
+    base = np.where(tangent, best, np.where(allowed, alone, pen).sum(axis=1))
+    d_tan = np.where(allowed, pen - priced, np.inf)
+    d_crude = np.where(allowed, pen - alone, np.inf)
+    return base, np.where(tangent[:, None], d_tan, d_crude)
+
+
+def _branch_and_bound(
+    prob: JointProblem,
+    allowed: np.ndarray,
+    base: np.ndarray,
+    d: np.ndarray,
+    x: np.ndarray,
+    nu: np.ndarray,
+    served: np.ndarray,
+    best: np.ndarray,
     it: int,
 ) -> tuple[np.ndarray, ...]:
-    """Best-first search over the set of dropped loops, per open cell.
+    """Best-first search over the set ``Z`` of given-up loops, per open cell.
 
-    Any solution that drops the set ``Z`` of allowed loops costs at least
-    ``base + sum_{j in Z} d_j`` with ``base = sum_allowed alone_j + sum_not_allowed P_j`` and
-    ``d_j = P_j - alone_j > 0``. Sets ``Z`` are generated in increasing order of that bound
-    (the classic successor rule on sorted weights); each is solved exactly (convex) until
-    the next bound reaches the incumbent, which proves optimality, or ``MAX_SUBSETS`` sets
-    have been tried, in which case ``best - next bound`` is the proven gap.
+    With the bound ``base + sum_{j in Z} d_j`` (:func:`_drop_bounds`; ``d`` may be negative),
+    write ``Z = T xor F`` with ``F = {d < 0}``: the bound is ``base + sum_F d + sum_T |d|``,
+    and sets ``T`` are generated in increasing order of ``sum_T |d|`` (the classic successor
+    rule on sorted weights). Each set is solved exactly (convex) until the next bound
+    reaches the incumbent, which proves optimality, or ``MAX_SUBSETS`` sets have been tried,
+    in which case ``best - next bound`` is the proven gap.
     """
     n = prob.shape[0]
     gap = np.zeros(n)
-    pen = prob.penalty
-    base = np.where(allowed, alone, pen).sum(axis=1)
-    d = np.where(allowed, pen - alone, np.inf)
     for cell in range(n):
-        order = np.argsort(d[cell])
-        w = d[cell][order]
-        m = int(np.isfinite(w).sum())
+        dc = d[cell]
+        finite = np.isfinite(dc)
+        flip = finite & (dc < 0)
+        w_all = np.where(finite, np.abs(dc), np.inf)
+        order = np.argsort(w_all)
+        w = w_all[order]
+        m = int(finite.sum())
         if m == 0:
             continue
+        root_bound = base[cell] + dc[flip].sum()
         sub = _repeat_cells(prob, np.array([cell]))
-        # Heap of (bound, last index in `order`, dropped indices).
-        heap: list[tuple[float, int, tuple[int, ...]]] = [(base[cell], -1, ())]
+        # Heap of (bound, last index in `order`, indices of T).
+        heap: list[tuple[float, int, tuple[int, ...]]] = [(root_bound, -1, ())]
         tried = 0
         next_bound = np.inf
         while heap:
-            bound, last, dropped = heapq.heappop(heap)
-            if bound >= best[cell] * (1.0 - 1e-12):
+            bound, last, chosen = heapq.heappop(heap)
+            if bound >= best[cell] - 1e-12 * abs(best[cell]):
                 next_bound = bound
                 break
             if tried >= MAX_SUBSETS:
                 next_bound = bound
                 break
             if last + 1 < m:
-                heapq.heappush(heap, (bound + w[last + 1], last + 1, (*dropped, last + 1)))
+                heapq.heappush(heap, (bound + w[last + 1], last + 1, (*chosen, last + 1)))
                 if last >= 0:
-                    swapped = (*dropped[:-1], last + 1)
+                    swapped = (*chosen[:-1], last + 1)
                     heapq.heappush(heap, (bound - w[last] + w[last + 1], last + 1, swapped))
-            cand = allowed[cell].copy()
-            cand[order[list(dropped)]] = False
+            dropped = flip.copy()
+            dropped[order[list(chosen)]] ^= True
+            cand = allowed[cell] & ~dropped
             if np.array_equal(cand, served[cell]) or not np.any(cand):
                 continue
             tried += 1
@@ -660,9 +694,8 @@ def _branch_and_bound(
             if val < best[cell]:
                 best[cell] = val
                 x[cell], nu[cell], served[cell] = xc[0], nuc[0], cand
-        gap[cell] = max(0.0, best[cell] - next_bound) if np.isfinite(next_bound) else 0.0
-        if not heap and np.isinf(next_bound):
-            gap[cell] = 0.0
+        if np.isfinite(next_bound):
+            gap[cell] = max(0.0, best[cell] - next_bound)
     return x, nu, served, gap, it
 
 
@@ -719,9 +752,14 @@ def _solve_joint(prob: JointProblem) -> JointSolution:
     gap = np.zeros(n)
     if np.all(np.isfinite(prob.penalty)):
         best = cost.sum(axis=1)
-        base = np.where(allowed, alone, prob.penalty).sum(axis=1)
-        d_min = np.where(allowed & served, prob.penalty - alone, np.inf).min(axis=1)
-        proven = (served == allowed).all(axis=1) & (base + d_min >= best * (1.0 - 1e-12))
+        base, d_drop = _drop_bounds(prob, allowed, alone, x, nu, served, best)
+        # Proven when no set of given-up loops has a bound below the root's cost: the
+        # lowest bound is base + (sum of the negative d_j), or base + min d if none is.
+        finite = np.isfinite(d_drop)
+        neg = np.where(finite, np.minimum(d_drop, 0.0), 0.0).sum(axis=1)
+        d_min = np.where(finite, d_drop, np.inf).min(axis=1)
+        lowest = np.where(neg < 0, base + neg, base + d_min)
+        proven = (served == allowed).all(axis=1) & (lowest >= best - 1e-12 * np.abs(best))
         open_cells = np.flatnonzero(~proven)
         if open_cells.size and k <= ENUMERATE_MAX_K:
             xs, nus, ss, it_e = _enumerate_served(
@@ -734,7 +772,8 @@ def _solve_joint(prob: JointProblem) -> JointSolution:
             xs, nus, ss, gs, it_bb = _branch_and_bound(
                 _repeat_cells(prob, open_cells),
                 allowed[open_cells],
-                alone[open_cells],
+                base[open_cells],
+                d_drop[open_cells],
                 x[open_cells].copy(),
                 nu[open_cells].copy(),
                 served[open_cells].copy(),
