@@ -6,6 +6,8 @@ Virtual User and New Uplink-Downlink Tradeoff" (the paper), with the corrections
 multi-loop extension of ``docs/model.md``.
 """
 
+import gymnasium
+
 from sc3env.config import LoopConfig
 from sc3env.control import (
     Plant,
@@ -23,14 +25,28 @@ from sc3env.cycle import (
     optimal_times,
     time_per_task_bit_s,
 )
+from sc3env.env import MultiLoopEnv
 from sc3env.link import path_loss_db_paper, path_loss_db_uma, rate_bps
+from sc3env.scenario import Scenario
+from sc3env.vector import MultiLoopVectorEnv
 
 __version__ = "0.1.0"
+
+gymnasium.register(
+    id="sc3env/MultiLoop-v0",
+    entry_point="sc3env.env:MultiLoopEnv",
+    vector_entry_point="sc3env.vector:MultiLoopVectorEnv",
+    max_episode_steps=None,  # the env truncates itself at the scenario's horizon
+    disable_env_checker=False,
+)
 
 __all__ = [
     "Allocation",
     "LoopConfig",
+    "MultiLoopEnv",
+    "MultiLoopVectorEnv",
     "Plant",
+    "Scenario",
     "__version__",
     "cycle_bits",
     "entropy_power",

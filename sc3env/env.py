@@ -1,0 +1,955 @@
+"""The multi-loop Gymnasium environment: K SC³ loops (virtual users) share one cell.
+
+Orchestration only: the physics are the pure functions of :mod:`sc3env.link`,
+:mod:`sc3env.cycle`, :mod:`sc3env.control`, :mod:`sc3env.channel` and :mod:`sc3env.action`.
+The step path is a fused, vectorized transcription of them over ``(envs, loops)`` arrays
+(checked against them in ``tests/test_env_api.py``); :class:`_Core` holds it and serves both
+:class:`MultiLoopEnv` (no batch dims) and :class:`sc3env.vector.MultiLoopVectorEnv`.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from sc3env import channel as ch
+from sc3env.action import (
+    KAPPA_CPU,
+    KAPPA_SHARE,
+    KAPPA_TIME,
+    KAPPA_UL,
+    action_size,
+    action_slices,
+    action_to_allocation,
+    allocation_to_action,
+    bandwidth_map,
+    softmax,
+)
+from sc3env.config import LoopConfig
+from sc3env.control import dynamic_cost, dynamic_entropy_step
+from sc3env.cycle import cycle_bits, optimal_times
+from sc3env.link import rate_bps
+from sc3env.scenario import COST_MODES, Scenario
+
+__all__ = [
+    "GAIN_SPAN_DB",
+    "INFO_KEYS",
+    "STATIC_FEATURES",
+    "CostModel",
+    "DynamicCost",
+    "LoopConstants",
+    "MultiLoopEnv",
+    "StationaryCost",
+    "resolve_cost_model",
+]
+
+_LN2 = math.log(2.0)
+
+GAIN_SPAN_DB = 50.0
+"""Observed gains are ``clip((10 log10 g - center_db) / GAIN_SPAN_DB, -1, 1)``."""
+
+MAX_CHUNK_CYCLES = 1024
+"""Channel traces are generated this many cycles at a time (the whole episode if shorter)."""
+
+INFO_KEYS = (
+    "gain_ul",
+    "gain_dl",
+    "bandwidth_ul_hz",
+    "bandwidth_dl_hz",
+    "cpu_hz",
+    "time_ul_s",
+    "time_comp_s",
+    "time_dl_s",
+    "task_bits",
+    "lqr_cost",
+    "stable",
+    "excess_cost",
+    "bits_ul",
+    "bits_dl",
+)
+"""Per-loop arrays in every step's ``info`` (cost models may add more)."""
+
+STATIC_FEATURES = (
+    "log2_det_a / n_state",
+    "log10(n_state) / 3",
+    "log10(rho) / 4",
+    "log10(alpha_cycles_per_bit) / 4",
+    "log10(cycle_s / 1 ms) / 3",
+    "log10(cpu_hz / 1 GHz) / 3",
+    "log10(lqr_scale) / 3",
+)
+"""Static per-loop observation features, each clipped to [-1, 1] (``cpu_hz``: the loop's,
+or the pool over K when shared; ``lqr_scale`` floored at 1e-3)."""
+
+
+@dataclass(frozen=True, eq=False)
+class LoopConstants:
+    """Per-loop constant arrays ``(K,)`` (radio ones ``(2K,)``: UL then DL), built once.
+
+    The parameters that the step's pure functions read; see :class:`LoopConfig` for the
+    meaning of the fields.
+    """
+
+    n_state: np.ndarray
+    log2_det_a: np.ndarray
+    lqr_scale: np.ndarray
+    lqr_floor: np.ndarray
+    noise_entropy_power: np.ndarray
+    det_m_root: np.ndarray
+    rho: np.ndarray
+    alpha_cycles_per_bit: np.ndarray
+    cycle_s: np.ndarray
+    cpu_hz: np.ndarray
+    """The loops' own CPUs (per-loop mode) or an equal split of the pool (shared mode)."""
+    snr_per_gain_hz: np.ndarray
+    """``P / N0`` (Hz), (2K,): the SNR coefficient is ``c = g P / N0``."""
+    penalty: np.ndarray
+    """``unstable_penalty * lqr_scale``: the cap on a loop-cycle's excess cost."""
+    bandwidth_hz: float
+    cpu_pool_hz: float
+    unstable_penalty: float
+
+    @classmethod
+    def from_scenario(cls, scenario: Scenario) -> LoopConstants:
+        loops = scenario.effective_loops
+        arr = scenario.loop_array
+        k = len(loops)
+        power = np.concatenate([arr("power_ul_w"), arr("power_dl_w")])
+        noise = np.array([lp.noise_w_per_hz for lp in loops])
+        cpu = np.full(k, scenario.cpu_hz / k) if scenario.cpu_shared else arr("cpu_hz")
+        scale = arr("lqr_scale")
+        out = cls(
+            n_state=arr("n_state"),
+            log2_det_a=arr("log2_det_a"),
+            lqr_scale=scale,
+            lqr_floor=arr("lqr_floor"),
+            noise_entropy_power=np.array([lp.noise_entropy_power for lp in loops]),
+            det_m_root=np.array([lp.det_m_root for lp in loops]),
+            rho=arr("rho"),
+            alpha_cycles_per_bit=arr("alpha_cycles_per_bit"),
+            cycle_s=arr("cycle_s"),
+            cpu_hz=cpu,
+            snr_per_gain_hz=power / np.concatenate([noise, noise]),
+            penalty=scenario.unstable_penalty * scale,
+            bandwidth_hz=float(scenario.bandwidth_hz),
+            cpu_pool_hz=float(scenario.cpu_hz),
+            unstable_penalty=float(scenario.unstable_penalty),
+        )
+        for name in out.__dataclass_fields__:
+            val = getattr(out, name)
+            if isinstance(val, np.ndarray):
+                val.setflags(write=False)
+        return out
+
+    @property
+    def n_loops(self) -> int:
+        return int(self.n_state.size)
+
+
+# -- cost models ---------------------------------------------------------------------------
+class CostModel:
+    """A cost model: each cycle, per-loop task bits -> per-loop excess cost (finite, >= 0).
+
+    The seam for new models (a simulated plant, say): subclass, register with
+    :func:`sc3env.scenario.register_cost_mode`, and select with ``cost_mode=name``.
+    Arrays are batched: ``batch + (K,)`` with ``batch = ()`` for one env, ``(N,)`` for N.
+
+    * ``__init__(consts, batch)``; :attr:`obs_features` per-loop observation features.
+    * :meth:`reset` with one generator per env (drawn from the env's ``np_random``).
+    * :meth:`step` returns the excess cost; :attr:`info` extra per-loop arrays of the step.
+    * :meth:`observe`: ``batch + (obs_features * K,)`` values in [-1, 1] (feature-major).
+    """
+
+    obs_features: int = 0
+
+    def __init__(self, consts: LoopConstants, batch: tuple[int, ...]) -> None:
+        self.consts = consts
+        self.batch = batch
+        self.info: dict[str, np.ndarray] = {}
+
+    def reset(self, rngs: Sequence[np.random.Generator]) -> None:
+        """Start an episode (``rngs``: one per env)."""
+
+    def step(self, task_bits: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def observe(self) -> np.ndarray:
+        return np.empty((*self.batch, 0), dtype=np.float32)
+
+
+class StationaryCost(CostModel):
+    """The paper's bound each cycle (eq. (9)), capped at a finite penalty.
+
+    ``e_k = lqr_scale_k / (2^(2 (D_k - log2|det A_k|) / n_k) - 1)`` (:func:`excess_cost`)
+    and ``cost_k = min(e_k, P_k)`` with ``P_k = unstable_penalty * lqr_scale_k``. An
+    unstable loop-cycle (``D_k <= log2|det A_k|``, eq. (10)) costs ``P_k``.
+    """
+
+    def __init__(self, consts: LoopConstants, batch: tuple[int, ...]) -> None:
+        super().__init__(consts, batch)
+        c = consts
+        shape = (*batch, c.n_loops)
+
+        def full(x: np.ndarray | float) -> np.ndarray:
+            return np.ascontiguousarray(np.broadcast_to(np.asarray(x, dtype=float), shape))
+
+        self._coef = full(2.0 * _LN2 / c.n_state)
+        # min(s / m, s p) = s / max(m, 1/p) for m = 2^(2 (D - a)/n) - 1 > 0, and for m <= 0
+        # (unstable) it gives s p: one maximum caps, and no division by <= 0 occurs.
+        self._inv_penalty = full(1.0 / c.unstable_penalty)
+        self._z_max = full(700.0)  # e^700 is finite: huge margins give e ~ 0, not overflow
+        self._scale = full(c.lqr_scale)
+        self._a = full(c.log2_det_a)
+
+    def step(self, task_bits: np.ndarray) -> np.ndarray:
+        z = np.subtract(task_bits, self._a)
+        np.multiply(z, self._coef, out=z)
+        np.minimum(z, self._z_max, out=z)
+        np.expm1(z, out=z)
+        np.maximum(z, self._inv_penalty, out=z)
+        return np.divide(self._scale, z, out=z)
+
+
+class DynamicCost(CostModel):
+    """The entropy-power recursion of ``shared/notes/model.md`` section 4 (a modelling choice).
+
+    ``N_{i+1} = |det A|^(2/n) 2^(-2 D_i / n) N_i + N(v)`` (:func:`dynamic_entropy_step`),
+    excess ``n |det M|^(1/n) (N_{i+1} - N(v))`` (:func:`dynamic_cost` minus ``tr(Sigma S)``).
+    Each episode starts at ``N_0 = N(v)`` (the state known up to one cycle of process noise).
+    ``N`` is capped at ``N_cap = (1 + unstable_penalty) N(v)``, so the excess never exceeds
+    the stationary penalty ``P_k`` and nothing overflows; capped loop-cycles are flagged in
+    ``info["entropy_capped"]``. For constant ``D`` the fixed point gives the paper's bound.
+    Observation feature: ``2 log(N / N(v)) / log(1 + unstable_penalty) - 1`` in [-1, 1].
+    """
+
+    obs_features = 1
+
+    def __init__(self, consts: LoopConstants, batch: tuple[int, ...]) -> None:
+        super().__init__(consts, batch)
+        c = consts
+        if np.any(c.noise_entropy_power <= 0):
+            raise ValueError("lqr_scale must be > 0 for every loop in cost_mode='dynamic'")
+        self._nv = c.noise_entropy_power
+        self._cap = (1.0 + c.unstable_penalty) * self._nv
+        self._log_span = math.log1p(c.unstable_penalty)
+        self.entropy = np.broadcast_to(self._nv, (*batch, c.n_loops)).copy()
+
+    def reset(self, rngs: Sequence[np.random.Generator]) -> None:
+        self.entropy = np.broadcast_to(self._nv, (*self.batch, self.consts.n_loops)).copy()
+
+    def step(self, task_bits: np.ndarray) -> np.ndarray:
+        c = self.consts
+        with np.errstate(over="ignore"):  # a huge growth factor only hits the cap below
+            n_next = dynamic_entropy_step(
+                self.entropy, task_bits, c.n_state, c.log2_det_a, c.noise_entropy_power
+            )
+        capped = n_next > self._cap
+        n_next = np.minimum(n_next, self._cap)
+        self.entropy = n_next
+        self.info = {"entropy_power": n_next.copy(), "entropy_capped": capped}
+        cost = dynamic_cost(n_next, c.n_state, c.det_m_root, c.noise_entropy_power, c.lqr_floor)
+        return np.maximum(cost - c.lqr_floor, 0.0)
+
+    def observe(self) -> np.ndarray:
+        x = np.log(self.entropy / self._nv) * (2.0 / self._log_span) - 1.0
+        return np.clip(x, -1.0, 1.0).astype(np.float32)
+
+
+def resolve_cost_model(name: str) -> type[CostModel]:
+    """The :class:`CostModel` class registered as ``name`` in :data:`COST_MODES`."""
+    if name not in COST_MODES:
+        raise ValueError(f"cost_mode must be one of {sorted(COST_MODES)}, got {name!r}")
+    module, _, attr = COST_MODES[name].partition(":")
+    try:
+        cls = getattr(importlib.import_module(module), attr)
+    except (ImportError, AttributeError) as err:
+        raise ValueError(f"cost_mode {name!r}: cannot load {COST_MODES[name]} ({err})") from err
+    if not (isinstance(cls, type) and issubclass(cls, CostModel)):
+        raise ValueError(f"cost_mode {name!r}: {COST_MODES[name]} is not a CostModel subclass")
+    return cls
+
+
+# -- the batched core ----------------------------------------------------------------------
+def _static_features(scenario: Scenario, consts: LoopConstants) -> np.ndarray:
+    c = consts
+    feats = np.stack(
+        [
+            c.log2_det_a / c.n_state,
+            np.log10(c.n_state) / 3.0,
+            np.log10(c.rho) / 4.0,
+            np.log10(c.alpha_cycles_per_bit) / 4.0,
+            np.log10(c.cycle_s / 1e-3) / 3.0,
+            np.log10(c.cpu_hz / 1e9) / 3.0,
+            np.log10(np.maximum(c.lqr_scale, 1e-3)) / 3.0,
+        ]
+    )
+    return np.clip(feats, -1.0, 1.0).astype(np.float32).reshape(-1)
+
+
+def gain_center_db(scenario: Scenario) -> float:
+    """Centre of the observed-gain normalisation: the mean nominal path gain (dB) of the
+    scenario's links (fixed when the env is built)."""
+    params = ch.ChannelParams.from_scenario(scenario)
+    return float(-np.mean(params.static_path_loss_db))
+
+
+def _check_action(action: Any, shape: tuple[int, ...]) -> np.ndarray:
+    """float64 copy of ``action`` clipped to [-1, 1]; ValueError on shape or NaN/inf."""
+    a = np.array(action, dtype=np.float64)
+    if a.shape != shape:
+        raise ValueError(f"action must have shape {shape}, got {a.shape}")
+    if a.ndim == 1:  # one env: builtins on a short list beat numpy reductions
+        vals = a.tolist()
+        total = sum(vals)
+        ok = total == total and min(vals) >= -1.0 and max(vals) <= 1.0  # NaN != NaN
+    else:
+        ok = a.min() >= -1.0 and a.max() <= 1.0
+    if not ok:
+        if not np.all(np.isfinite(a)):
+            raise ValueError("action must be finite (got NaN or inf)")
+        np.clip(a, -1.0, 1.0, out=a)
+    return a
+
+
+class _Core:
+    """State and step of a batch of envs (``batch = ()`` for a single env).
+
+    Episode timeline: cycles ``0 .. horizon - 1`` take actions; the observation after the
+    last one shows cycle ``horizon``. Channel chunks hold rows for cycles ``c0 - 1 .. c0 +
+    C - 1`` (row 0: the cycle before, for delayed CSI).
+    """
+
+    def __init__(self, scenario: Scenario, batch: tuple[int, ...], center_db: float) -> None:
+        self.scenario = scenario
+        self.batch = batch
+        self.k = k = scenario.n_loops
+        self.consts = c = LoopConstants.from_scenario(scenario)
+        self.params = ch.ChannelParams.from_scenario(scenario)
+        self.cpu_shared = scenario.cpu_shared
+        self.time_action = scenario.time_control == "action"
+        self.slices = action_slices(
+            k, cpu_shared=self.cpu_shared, time_control=scenario.time_control
+        )
+        self.action_shape = (
+            *batch,
+            action_size(k, cpu_shared=self.cpu_shared, time_control=scenario.time_control),
+        )
+        self.cost = resolve_cost_model(scenario.cost_mode)(c, batch)
+        self.horizon = int(scenario.horizon)
+        self.center_db = float(center_db)
+        self.chunk_cycles = min(self.horizon + 1, MAX_CHUNK_CYCLES)
+        self._static = _static_features(scenario, c)
+        self.n_obs = 2 * k + self._static.size + self.cost.obs_features * k
+        template = np.zeros((*batch, self.n_obs), dtype=np.float32)
+        template[..., 2 * k : 2 * k + self._static.size] = self._static
+        self._obs_template = template
+        self._has_cost_obs = self.cost.obs_features > 0
+        # Whole observations are precomputed per chunk when that stays small.
+        n_env = int(np.prod(batch)) if batch else 1
+        self._full_obs = (
+            not self._has_cost_obs and (self.chunk_cycles + 1) * n_env * self.n_obs < 2**21
+        )
+        self._fast = not (self.cpu_shared or self.time_action)
+        self._bw_only = self.action_shape[-1] == 2 * k
+        # Constants of the fused step, materialised at the batch shape: same-shape numpy
+        # operations are the cheapest there are (no broadcasting, no scalars).
+        shape_k, shape_2k = (*batch, k), (*batch, 2 * k)
+
+        def full(x: np.ndarray | float, shape: tuple[int, ...]) -> np.ndarray:
+            return np.ascontiguousarray(np.broadcast_to(np.asarray(x, dtype=float), shape))
+
+        self._kvec = full(
+            np.concatenate([np.full(k, KAPPA_SHARE), np.full(k, -KAPPA_UL)]), shape_2k
+        )
+        self._inv_weight = full(np.concatenate([_LN2 / c.rho, np.full(k, _LN2)]), shape_2k)
+        self._comp = full(c.alpha_cycles_per_bit / (c.rho * c.cpu_hz), shape_k)
+        self._inv_rho = full(1.0 / c.rho, shape_k)
+        self._bandwidth = full(c.bandwidth_hz, shape_k)
+        self._ones = full(1.0, shape_k)
+        self._cycle = full(c.cycle_s, shape_k)
+        self._floor = full(c.lqr_floor, shape_k)
+        self._log2_det_a = full(c.log2_det_a, shape_k)
+        self._cpu = full(c.cpu_hz, shape_k)
+        self._neg_inv_k = -1.0 / k
+        self._shape_2k = shape_2k
+        self.last_info: dict[str, np.ndarray] | None = None
+
+    # -- episode start and channel chunks ------------------------------------------------
+    def begin(self, rngs: Sequence[np.random.Generator]) -> np.ndarray:
+        """Start an episode; ``rngs`` are the envs' ``np_random`` (one per env)."""
+        # Dedicated generators, seeded from np_random: the channel (and so the whole
+        # trace) depends on the seed only, never on actions.
+        seeds = [rng.integers(0, 2**63, size=2) for rng in rngs]
+        self._ch_rngs = [np.random.default_rng(int(s[0])) for s in seeds]
+        cost_rngs = [np.random.default_rng(int(s[1])) for s in seeds]
+        n_init, m_init = ch.initial_sizes(self.params)
+        (n0, m0), (normals, uniforms) = self._draw(n_init, m_init)
+        state = ch.initial_state_from(self.params, n0, m0)
+        self._ch_state = state
+        gain0 = ch.power_gain(self.params, state).reshape((*self.batch, 2 * self.k))
+        self._start_chunk(gain0, normals, uniforms)
+        self.cost.reset(cost_rngs)
+        self.t = 0
+        self.last_info = None
+        return self._observe(1)
+
+    def _draw(self, n_init: int = 0, m_init: int = 0) -> tuple[tuple[np.ndarray, ...], ...]:
+        """One batch of normals and one of uniforms per env: ``n_init`` / ``m_init`` for an
+        initial state first, then a chunk's innovations (and CSI noise), cycle-major.
+
+        Returns ``((init normals B + (n_init,), init uniforms), (chunk normals (C,) + B +
+        (nn + csi,), chunk uniforms (C,) + B + (nu,)))``.
+        """
+        nn, nu = self.params.innovation_sizes
+        csi = 2 * self.k if self.scenario.csi_noise_std_db > 0 else 0
+        c = self.chunk_cycles
+        normals = [r.standard_normal(n_init + c * (nn + csi)) for r in self._ch_rngs]
+        uniforms = [r.random(m_init + c * nu) for r in self._ch_rngs]
+        if not self.batch:
+            x, y = normals[0], uniforms[0]
+            return (x[:n_init], y[:m_init]), (
+                x[n_init:].reshape(c, nn + csi),
+                y[m_init:].reshape(c, nu),
+            )
+        init = (np.stack([x[:n_init] for x in normals]), np.stack([y[:m_init] for y in uniforms]))
+        chunk = (
+            np.stack([x[n_init:].reshape(c, nn + csi) for x in normals], axis=1),
+            np.stack([y[m_init:].reshape(c, nu) for y in uniforms], axis=1),
+        )
+        return init, chunk
+
+    def _start_chunk(
+        self,
+        gain_before: np.ndarray,
+        normals: np.ndarray | None = None,
+        uniforms: np.ndarray | None = None,
+    ) -> None:
+        """Generate the next ``chunk_cycles`` cycles of channel (rows 1..C; row 0 is the
+        cycle before) from the chunk's draws ``(C,) + B + (n,)`` (drawn here if not given)."""
+        if normals is None or uniforms is None:
+            _, (normals, uniforms) = self._draw()
+        n = self.chunk_cycles
+        nn, nu = self.params.innovation_sizes
+        self._ch_state, gains = ch.simulate(
+            self.params, self._ch_state, normals[..., :nn], uniforms[..., :nu]
+        )
+        gains = gains.reshape((n, *self.batch, 2 * self.k))
+        gains = np.concatenate([gain_before[None], gains])
+        gains.setflags(write=False)
+        self._gains = gains
+        self._gains_ul = gains[..., : self.k]  # views: info rows without per-step slicing
+        self._gains_dl = gains[..., self.k :]
+        self._snr = gains * self.consts.snr_per_gain_hz
+        # Observed gains: this cycle's (csi_delay=0) or the previous one's, plus noise (dB).
+        delay = self.scenario.csi_delay
+        seen_db = 10.0 * np.log10(np.maximum(gains[1 - delay : n + 1 - delay], 1e-300))
+        if self.scenario.csi_noise_std_db > 0:
+            seen_db = seen_db + self.scenario.csi_noise_std_db * normals[..., nn:]
+        chan = np.zeros(gains.shape, dtype=np.float32)
+        chan[1:] = np.clip((seen_db - self.center_db) / GAIN_SPAN_DB, -1.0, 1.0)
+        self._chan_obs = chan
+        if self._full_obs:
+            obs = np.empty((n + 1, *self._obs_template.shape), dtype=np.float32)
+            obs[...] = self._obs_template
+            obs[..., : 2 * self.k] = chan
+            self._obs_rows = obs
+        self._row = 1
+
+    def _observe(self, row: int) -> np.ndarray:
+        if self._full_obs:
+            return self._obs_rows[row].copy()
+        obs = self._obs_template.copy()
+        obs[..., : 2 * self.k] = self._chan_obs[row]
+        if self._has_cost_obs:
+            obs[..., self.n_obs - self.cost.obs_features * self.k :] = self.cost.observe()
+        return obs
+
+    @property
+    def current_gains(self) -> np.ndarray:
+        """True gains (UL | DL, ``batch + (2K,)``) of the cycle the next action applies to."""
+        return self._gains[self._row].copy()
+
+    # -- one cycle ---------------------------------------------------------------------
+    def step(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray | float, dict]:
+        """One SC³ cycle for a clipped float64 action; returns ``(obs, reward, info)``."""
+        k = self.k
+        row = self._row
+        snr = self._snr[row]
+        if self._fast:
+            # Closed form, per-loop CPU: a fused transcription of bandwidth_map (the same
+            # operation sequence, so bitwise equal), rate_bps and optimal_times over flat
+            # UL|DL arrays (checked against them in the tests).
+            x = np.multiply(a if self._bw_only else a[..., : 2 * k], self._kvec)
+            np.exp(x, out=x)
+            u = x[..., :k]
+            v = x[..., k:]
+            bw = np.empty(self._shape_2k)
+            b_u = bw[..., :k]
+            b_d = bw[..., k:]
+            den = np.add.reduce(u, axis=-1, keepdims=True) if self.batch else np.add.reduce(u)
+            np.divide(u, den, out=b_u)  # loop shares w = softmax(KAPPA_SHARE a_share)
+            np.multiply(b_u, self._bandwidth, out=b_u)
+            np.divide(b_u, np.add(v, self._ones), out=b_u)  # B_u = B w phi
+            np.multiply(b_u, v, out=b_d)  # B_d = B w (1 - phi) = B_u e^(-KAPPA_UL a_ul)
+            # R ln2 = B ln(1 + c/B) (eq. (4)); inv = [1/(rho R_u), 1/R_d].
+            y = np.divide(snr, bw)
+            np.log1p(y, out=y)
+            np.multiply(y, bw, out=y)
+            inv = np.divide(self._inv_weight, y, out=y)
+            inv_u = inv[..., :k]
+            inv_d = inv[..., k:]
+            # G = 1/(rho R_u) + 1/R_d + alpha/(rho f), D* = T/G, t_u* = D*/(rho R_u),
+            # t_d* = D*/R_d, t_c* = D* alpha/(rho f) (Theorem 1, eqs. (16)-(17)).
+            g = np.add(inv_u, inv_d)
+            np.add(g, self._comp, out=g)
+            d = np.divide(self._cycle, g, out=g)
+            t_u = np.multiply(inv_u, d)
+            t_c = np.multiply(self._comp, d)
+            t_d = np.multiply(inv_d, d)
+            cpu = self._cpu.copy()
+            bits_ul = np.multiply(self._inv_rho, d)
+            bits_dl = d  # closed form: t_d R_d = D exactly
+        else:
+            b_u, b_d, cpu, t_u, t_c, t_d, bits_ul, bits_dl, d = self._general_cycle(a, snr)
+        excess = self.cost.step(d)
+        info = {
+            "gain_ul": self._gains_ul[row],
+            "gain_dl": self._gains_dl[row],
+            "bandwidth_ul_hz": b_u,
+            "bandwidth_dl_hz": b_d,
+            "cpu_hz": cpu,
+            "time_ul_s": t_u,
+            "time_comp_s": t_c,
+            "time_dl_s": t_d,
+            "task_bits": d,
+            "lqr_cost": np.add(excess, self._floor),
+            "stable": np.greater(d, self._log2_det_a),
+            "excess_cost": excess,
+            "bits_ul": bits_ul,
+            "bits_dl": bits_dl,
+        }
+        if self.cost.info:
+            info.update(self.cost.info)
+        self.last_info = info
+        # Next cycle (a new channel chunk when this one is used up).
+        self.t += 1
+        row += 1
+        if row > self.chunk_cycles:
+            self._start_chunk(self._gains[-1])
+            row = 1
+        self._row = row
+        obs = self._obs_rows[row].copy() if self._full_obs else self._observe(row)
+        return obs, np.add.reduce(excess, -1) * self._neg_inv_k, info
+
+    def _general_cycle(self, a: np.ndarray, snr: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Shared CPU and/or action-given times, with the reference functions."""
+        k, c, sl = self.k, self.consts, self.slices
+        b_u, b_d = bandwidth_map(a[..., sl["share"]], a[..., sl["ul"]], c.bandwidth_hz)
+        if self.cpu_shared:
+            cpu = c.cpu_pool_hz * softmax(KAPPA_CPU * a[..., sl["cpu"]])
+        else:
+            cpu = self._cpu.copy()
+        c_u, c_d = snr[..., :k], snr[..., k:]
+        if self.time_action:
+            logits = a[..., sl["time"]].reshape((*a.shape[:-1], k, 3))
+            t = c.cycle_s[:, None] * softmax(KAPPA_TIME * logits)
+            t_u, t_c, t_d = t[..., 0], t[..., 1], t[..., 2]
+            # The compute slot caps what is processed (eq. (6)); D = min(rho D_u, D_d).
+            bits_ul, bits_dl, d = cycle_bits(
+                b_u, b_d, t_u, t_c, t_d, cpu, c_u, c_d, c.rho, c.alpha_cycles_per_bit
+            )
+        else:
+            t_u, t_c, t_d, d = optimal_times(
+                rate_bps(b_u, c_u),
+                rate_bps(b_d, c_d),
+                cpu,
+                c.rho,
+                c.alpha_cycles_per_bit,
+                c.cycle_s,
+            )
+            bits_ul, bits_dl = d / c.rho, d.copy()
+        return (b_u, b_d, cpu, t_u, np.asarray(t_c), t_d, bits_ul, bits_dl, np.asarray(d, float))
+
+
+def _scenario_from_kwargs(
+    scenario: str | Scenario,
+    n_loops: int | None,
+    cost_mode: str | None,
+    time_control: str | None,
+    overrides: dict[str, Any],
+) -> Scenario:
+    kw = dict(overrides)
+    if n_loops is not None:
+        kw["n_loops"] = n_loops
+    if cost_mode is not None:
+        kw["cost_mode"] = cost_mode
+    if time_control is not None:
+        kw["time_control"] = time_control
+    return Scenario.load(scenario, **kw)
+
+
+# -- the env -------------------------------------------------------------------------------
+class MultiLoopEnv(gym.Env[np.ndarray, np.ndarray]):
+    """
+    ## Description
+
+    K sensing-communication-computing-control (SC³) loops share one cell. Each loop is a
+    *virtual user*: its sensor uploads raw data to the computing center (UL), which
+    computes a command and sends it to the actuator (DL), once per control cycle (Fang et
+    al., the paper; ``shared/notes/model.md``). A loop stays stable only if the task
+    information ``D = min(rho D_u, D_d)`` delivered per cycle exceeds its intrinsic entropy
+    rate ``log2|det A|``, and its LQR cost falls as ``D`` grows (the paper's eq. (9)). Each
+    step is one SC³ cycle of every loop: the agent splits the cell's bandwidth (and, where
+    shared, the computing center's CPU) among the loops' ULs and DLs; within each loop's
+    cycle, time follows the paper's closed form (Theorem 1) unless
+    ``time_control="action"``. Channels vary from cycle to cycle (path loss, log-normal
+    shadowing, Gauss-Markov Rayleigh/Rician fading, optional mobility) and never depend on
+    the actions: the same seed gives every scheme the same channels.
+
+    ## Action Space
+
+    ``Box(-1, 1, (A,), float32)``, ``A = 2K`` (+K with a shared CPU, +3K with
+    ``time_control="action"``), laid out ``[a_share (K), a_ul (K), a_cpu (K), a_time (3K,
+    loop-major ul, comp, dl)]`` and mapped (:mod:`sc3env.action`) to
+
+    - bandwidth ``B_u,k = B w_k phi_k``, ``B_d,k = B w_k (1 - phi_k)`` with loop shares
+      ``w = softmax(5 a_share)`` (any two within a factor e^10; at least
+      ``e^-10 / (e^-10 + K - 1)``) and UL fractions ``phi = sigmoid(6 a_ul)`` in
+      ``[0.0025, 0.9975]``; the whole cell bandwidth is always allocated;
+    - CPU ``f = f_max softmax(5 a_cpu)`` (shared computing center);
+    - times ``(t_u, t_c, t_d)_k = T_k softmax(5 a_time[k])``; bits are then
+      ``D_u = min(t_u R_u, t_c f / alpha)`` (the compute slot caps processing), ``D_d = t_d
+      R_d``.
+
+    Out-of-range values are clipped; NaN/inf or a wrong shape raise ``ValueError``.
+    ``env.unwrapped.allocation_to_action(B_u, B_d, cpu_hz=..., time_fractions=...)`` gives
+    the action that realises an allocation (relative 1e-6 after float32 rounding).
+
+    ## Observation Space
+
+    ``Box(-1, 1, (9K,) or (10K,), float32)``, feature-major blocks of K loops:
+
+    | Index          | Observation (per loop k)                                   | Min | Max |
+    |----------------|------------------------------------------------------------|-----|-----|
+    | 0 .. K-1       | UL gain ``(10 log10 g_u - c0) / 50 dB``                     | -1  | 1   |
+    | K .. 2K-1      | DL gain ``(10 log10 g_d - c0) / 50 dB``                     | -1  | 1   |
+    | 2K .. 3K-1     | ``log2_det_a / n_state``                                    | -1  | 1   |
+    | 3K .. 4K-1     | ``log10(n_state) / 3``                                      | -1  | 1   |
+    | 4K .. 5K-1     | ``log10(rho) / 4``                                          | -1  | 1   |
+    | 5K .. 6K-1     | ``log10(alpha_cycles_per_bit) / 4``                         | -1  | 1   |
+    | 6K .. 7K-1     | ``log10(cycle_s / 1 ms) / 3``                               | -1  | 1   |
+    | 7K .. 8K-1     | ``log10(cpu_hz / 1 GHz) / 3`` (pool / K when shared)        | -1  | 1   |
+    | 8K .. 9K-1     | ``log10(lqr_scale) / 3``                                    | -1  | 1   |
+    | 9K .. 10K-1    | dynamic mode: ``2 log(N / N(v)) / log(1 + penalty) - 1``    | -1  | 1   |
+
+    All clipped to [-1, 1]. ``c0`` (``env.unwrapped.gain_center_db``) is the scenario's mean
+    nominal path gain in dB, fixed when the env is built. The gains are those of the cycle
+    the next action applies to (``csi_delay=1``: the previous cycle's; ``csi_noise_std_db``
+    adds Gaussian noise in dB). True gains: ``env.unwrapped.current_gain_ul`` / ``_dl``.
+
+    ## Rewards
+
+    ``-sum_k excess_k / K``: the cost above each loop's full-information floor
+    ``tr(Sigma S)``. ``cost_mode="stationary"``: the paper's bound per cycle, capped at
+    ``P_k = unstable_penalty * lqr_scale_k`` (default 100): an unstable loop-cycle costs
+    ``P_k`` and has ``info["stable"] = False``. ``cost_mode="dynamic"``: the entropy-power
+    recursion of the note's section 4, from ``N_0 = N(v)``, its state capped at
+    ``(1 + unstable_penalty) N(v)`` (flag ``info["entropy_capped"]``).
+
+    ## Starting State
+
+    Each reset draws a new channel trace (initial fading, shadowing, positions and all the
+    innovations) from a generator seeded from ``np_random``; the dynamic state starts at
+    ``N(v)``.
+
+    ## Episode End
+
+    Truncation after ``horizon`` cycles (default 200). ``terminated`` is always ``False``:
+    an unstable loop is penalised, not terminal.
+
+    ## Info
+
+    Per-loop arrays (shape ``(K,)``): ``gain_ul``, ``gain_dl`` (true linear power gains of
+    the cycle), ``bandwidth_ul_hz``, ``bandwidth_dl_hz``, ``cpu_hz``, ``time_ul_s``,
+    ``time_comp_s``, ``time_dl_s``, ``task_bits``, ``lqr_cost`` (excess + floor),
+    ``stable``, ``excess_cost``, ``bits_ul`` (raw UL bits uploaded and processed),
+    ``bits_dl``; dynamic mode adds ``entropy_power``, ``entropy_capped``.
+
+    ## Arguments
+
+    ```python
+    >>> import gymnasium as gym, sc3env
+    >>> env = gym.make("sc3env/MultiLoop-v0", n_loops=4, scenario="default")
+    >>> obs, info = env.reset(seed=0, options={"fading": "rician"})
+
+    ```
+
+    | Parameter      | Type                | Default     | Description                       |
+    |----------------|---------------------|-------------|-----------------------------------|
+    | `n_loops`      | `int \\| None`       | `None`      | K (None: the preset's, default 4) |
+    | `scenario`     | `str \\| Scenario`   | `"default"` | preset, TOML/YAML path, Scenario  |
+    | `cost_mode`    | `str \\| None`       | `None`      | `"stationary"` or `"dynamic"`     |
+    | `time_control` | `str \\| None`       | `None`      | `"closed_form"` or `"action"`     |
+    | `render_mode`  | `str \\| None`       | `None`      | `"ansi"` or `"rgb_array"`         |
+    | `**overrides`  |                     |             | Scenario / per-loop fields        |
+
+    Presets: ``paper`` (the paper's single loop, static channel), ``default`` (4
+    heterogeneous loops), ``dense`` (16). ``None`` for ``cost_mode``/``time_control`` keeps
+    the scenario's (``"stationary"``/``"closed_form"`` in all presets). Another ``n_loops``
+    cycles the preset's loops (distances varied) and scales the cell's bandwidth and shared
+    CPU with it. Per-loop overrides take a scalar or K values (``loop_cpu_hz`` for each
+    loop's CPU).
+
+    ``reset(options={...})`` overrides scenario fields for that episode (not those that
+    change the spaces).
+
+    ## Vectorized environment
+
+    ``gym.make_vec("sc3env/MultiLoop-v0", num_envs=N, vectorization_mode="vector_entry_point")``
+    gives :class:`sc3env.vector.MultiLoopVectorEnv`, batched numpy, equal to N single envs
+    seeded alike (autoreset ``NEXT_STEP``).
+
+    ## Version History
+
+    * v0: Initial release.
+    """
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["ansi", "rgb_array"], "render_fps": 10}
+
+    def __init__(
+        self,
+        *,
+        n_loops: int | None = None,
+        scenario: str | Scenario = "default",
+        cost_mode: str | None = None,
+        time_control: str | None = None,
+        render_mode: str | None = None,
+        **overrides: Any,
+    ) -> None:
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(
+                f"render_mode must be one of {self.metadata['render_modes']} or None, "
+                f"got {render_mode!r}"
+            )
+        self.render_mode = render_mode
+        self._base_scenario = _scenario_from_kwargs(
+            scenario, n_loops, cost_mode, time_control, overrides
+        )
+        self.gain_center_db = gain_center_db(self._base_scenario)
+        self._core = _Core(self._base_scenario, (), self.gain_center_db)
+        self.action_space = spaces.Box(-1.0, 1.0, self._core.action_shape, dtype=np.float32)
+        self.observation_space = spaces.Box(-1.0, 1.0, (self._core.n_obs,), dtype=np.float32)
+        self._action_shape = self._core.action_shape
+        self._horizon = self._core.horizon
+
+    # -- public views --------------------------------------------------------------------
+    @property
+    def scenario(self) -> Scenario:
+        """The scenario of the current episode."""
+        return self._core.scenario
+
+    @property
+    def loops(self) -> tuple[LoopConfig, ...]:
+        """Per-loop configurations as the cell sees them (:attr:`Scenario.effective_loops`)."""
+        return self._core.scenario.effective_loops
+
+    @property
+    def n_loops(self) -> int:
+        return self._core.k
+
+    @property
+    def current_gain_ul(self) -> np.ndarray:
+        """True UL linear power gains of the cycle the next action is applied to, (K,)."""
+        return self._core.current_gains[: self._core.k]
+
+    @property
+    def current_gain_dl(self) -> np.ndarray:
+        """True DL linear power gains of the cycle the next action is applied to, (K,)."""
+        return self._core.current_gains[self._core.k :]
+
+    @property
+    def entropy_state(self) -> np.ndarray | None:
+        """Dynamic mode: each loop's entropy power ``N_i`` (``None`` otherwise)."""
+        entropy = getattr(self._core.cost, "entropy", None)
+        return None if entropy is None else entropy.copy()
+
+    @property
+    def cycle(self) -> int:
+        """Cycles completed in this episode."""
+        return self._core.t
+
+    def action_to_allocation(self, action: np.ndarray) -> dict[str, np.ndarray]:
+        """:func:`sc3env.action.action_to_allocation` with this env's configuration."""
+        c = self._core.consts
+        return action_to_allocation(
+            action,
+            n_loops=self._core.k,
+            bandwidth_hz=c.bandwidth_hz,
+            cpu_hz=c.cpu_pool_hz if self._core.cpu_shared else c.cpu_hz,
+            cpu_shared=self._core.cpu_shared,
+            time_control=self.scenario.time_control,
+            cycle_s=c.cycle_s,
+        )
+
+    def allocation_to_action(
+        self,
+        bandwidth_ul_hz: np.ndarray,
+        bandwidth_dl_hz: np.ndarray,
+        *,
+        cpu_hz: np.ndarray | None = None,
+        time_fractions: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """:func:`sc3env.action.allocation_to_action` for this env's action layout.
+
+        With a shared CPU ``cpu_hz`` defaults to an equal split; with
+        ``time_control="action"`` ``time_fractions`` (K, 3) is required.
+        """
+        return _allocation_to_action(
+            self._core, bandwidth_ul_hz, bandwidth_dl_hz, cpu_hz, time_fractions
+        )
+
+    # -- Gymnasium API -------------------------------------------------------------------
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed)
+        self._core = _core_for_options(
+            self._core, self._base_scenario, options, (), self.gain_center_db
+        )
+        self._horizon = self._core.horizon
+        obs = self._core.begin([self.np_random])
+        return obs, {}
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        a = _check_action(action, self._action_shape)
+        obs, reward, info = self._core.step(a)
+        return obs, float(reward), False, self._core.t >= self._horizon, info
+
+    def render(self) -> str | np.ndarray | None:
+        if self.render_mode is None:
+            gym.logger.warn(
+                "render() called without a render_mode; pass render_mode='ansi' or 'rgb_array'"
+            )
+            return None
+        if self.render_mode == "ansi":
+            return render_ansi(self._core)
+        return render_rgb(self._core)
+
+
+# -- helpers shared with the vector env ----------------------------------------------------
+_SPACE_FIELDS = ("cpu_mode", "time_control")
+
+
+def _core_for_options(
+    core: _Core,
+    base: Scenario,
+    options: dict[str, Any] | None,
+    batch: tuple[int, ...],
+    center_db: float,
+) -> _Core:
+    """The core for an episode: the constructor's scenario, or it with ``options`` applied."""
+    if not options:
+        if core.scenario is base:
+            return core
+        return _Core(base, batch, center_db)
+    scenario = base.replace(**options)
+    new = _Core(scenario, batch, center_db)
+    if new.action_shape != core.action_shape or new.n_obs != core.n_obs:
+        raise ValueError(
+            "reset options may not change the action or observation space "
+            f"(n_loops, loops, {', '.join(_SPACE_FIELDS)}, cost_mode): got {sorted(options)}"
+        )
+    return new
+
+
+def _allocation_to_action(
+    core: _Core,
+    bandwidth_ul_hz: np.ndarray,
+    bandwidth_dl_hz: np.ndarray,
+    cpu_hz: np.ndarray | None,
+    time_fractions: np.ndarray | None,
+) -> np.ndarray:
+    b_u = np.asarray(bandwidth_ul_hz, dtype=float)
+    if core.cpu_shared:
+        if cpu_hz is None:
+            cpu_hz = np.full(b_u.shape, core.consts.cpu_pool_hz / core.k)
+    else:
+        cpu_hz = None
+    if core.time_action:
+        if time_fractions is None:
+            raise ValueError("time_fractions (K, 3) are required with time_control='action'")
+    else:
+        time_fractions = None
+    return allocation_to_action(b_u, bandwidth_dl_hz, cpu_hz=cpu_hz, time_fractions=time_fractions)
+
+
+def _last_rows(core: _Core) -> dict[str, np.ndarray] | None:
+    info = core.last_info
+    if info is None:
+        return None
+    if core.batch:
+        return {k: np.asarray(v)[0] for k, v in info.items()}
+    return info
+
+
+def render_ansi(core: _Core) -> str:
+    """A text table of the last cycle (the first env of a batch)."""
+    info = _last_rows(core)
+    head = f"cycle {core.t}/{core.horizon}  scenario {core.scenario.name}  K={core.k}"
+    if info is None:
+        return head + "  (no step yet)\n"
+    lines = [
+        head,
+        f"{'loop':>4} {'B_u kHz':>9} {'B_d kHz':>9} {'f GHz':>7} {'D bits':>9} "
+        f"{'excess':>10} {'stable':>6} {'g_u dB':>8} {'g_d dB':>8}",
+    ]
+    for i in range(core.k):  # rendering only, not the step path
+        lines.append(
+            f"{i:>4} {info['bandwidth_ul_hz'][i] / 1e3:9.2f} "
+            f"{info['bandwidth_dl_hz'][i] / 1e3:9.2f} "
+            f"{info['cpu_hz'][i] / 1e9:7.3f} {info['task_bits'][i]:9.1f} "
+            f"{info['excess_cost'][i]:10.4g} {bool(info['stable'][i])!s:>6} "
+            f"{10 * math.log10(info['gain_ul'][i]):8.1f} {10 * math.log10(info['gain_dl'][i]):8.1f}"
+        )
+    lines.append(f"reward {-float(np.mean(info['excess_cost'])):.6g}")
+    return "\n".join(lines) + "\n"
+
+
+def render_rgb(core: _Core) -> np.ndarray:
+    """Per-loop allocation (UL/DL bandwidth) and excess-cost bars, as an RGB array."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    info = _last_rows(core)
+    k = core.k
+    fig = Figure(figsize=(6.4, 3.6), dpi=80)
+    canvas = FigureCanvasAgg(fig)
+    ax1, ax2 = fig.subplots(1, 2)
+    idx = np.arange(k)
+    if info is not None:
+        bu = np.asarray(info["bandwidth_ul_hz"]) / 1e3
+        bd = np.asarray(info["bandwidth_dl_hz"]) / 1e3
+        ax1.bar(idx, bu, color="tab:blue", label="UL")
+        ax1.bar(idx, bd, bottom=bu, color="tab:orange", label="DL")
+        ex = np.asarray(info["excess_cost"])
+        colors = np.where(np.asarray(info["stable"]), "tab:green", "tab:red")
+        ax2.bar(idx, ex, color=list(colors))
+        ax1.legend(loc="upper right", fontsize=7)
+    ax1.set_title("bandwidth (kHz)", fontsize=9)
+    ax2.set_title(f"excess cost, cycle {core.t}", fontsize=9)
+    for ax in (ax1, ax2):
+        ax.set_xlabel("loop", fontsize=8)
+        ax.tick_params(labelsize=7)
+    fig.tight_layout()
+    canvas.draw()
+    return np.asarray(canvas.buffer_rgba())[..., :3].copy()

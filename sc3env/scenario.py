@@ -1,0 +1,508 @@
+"""Validated multi-loop scenarios: K SC³ loops (virtual users) in one cell, units in names.
+
+A :class:`Scenario` holds the loops (each a :class:`~sc3env.config.LoopConfig` with its own
+plant numbers, cycle, ``rho``, ``alpha``, powers and distances) and the cell: its total
+bandwidth, the computing center's CPU (per loop or a shared pool), the channel model
+(path loss, shadowing, small-scale fading, duplexing, mobility), the episode horizon, the
+cost model and the observation options (``shared/notes/model.md`` sections 2-4).
+
+Scenarios come from named presets (:data:`PRESETS`: ``paper``, ``default``, ``dense``),
+from TOML or YAML files, or are built directly; :meth:`Scenario.load` accepts all three and
+applies keyword overrides. Every field is validated on construction; a bad value raises
+``ValueError`` naming the field and its allowed range.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sc3env.config import LoopConfig
+
+__all__ = [
+    "COST_MODES",
+    "LOOP_FIELDS",
+    "PRESETS",
+    "Scenario",
+    "default_loops",
+    "register_cost_mode",
+]
+
+COST_MODES: dict[str, str] = {
+    "stationary": "sc3env.env:StationaryCost",
+    "dynamic": "sc3env.env:DynamicCost",
+}
+"""Cost models by name -> ``"module:Class"`` entry point (resolved lazily by the env).
+
+A new model (for example a simulated plant in ``sc3env/plant_sim.py``) is one line:
+``register_cost_mode("simulated", "sc3env.plant_sim:SimulatedCost")`` or an entry here; the
+class follows :class:`sc3env.env.CostModel`."""
+
+PATH_LOSS_MODELS = ("paper", "uma")
+FADING_MODELS = ("none", "rayleigh", "rician")
+DUPLEX_MODES = ("fdd", "tdd")
+MOBILITY_MODELS = ("random_direction", "random_waypoint")
+CPU_MODES = ("per_loop", "shared")
+TIME_CONTROLS = ("closed_form", "action")
+
+LOOP_FIELDS: tuple[str, ...] = (
+    "power_ul_w",
+    "power_dl_w",
+    "noise_psd_dbm_per_hz",
+    "carrier_hz",
+    "distance_ul_m",
+    "distance_dl_m",
+    "cycle_s",
+    "rho",
+    "alpha_cycles_per_bit",
+    "n_state",
+    "log2_det_a",
+    "lqr_scale",
+    "lqr_floor",
+)
+"""Per-loop :class:`LoopConfig` fields that overrides may set (a scalar broadcasts to all
+loops, a length-K sequence sets each). ``loop_cpu_hz`` sets each loop's ``cpu_hz``; the
+loops' ``bandwidth_hz`` is always the cell's (see :attr:`Scenario.effective_loops`)."""
+
+# Distance factors applied, copy by copy, when n_loops cycles a preset's loop templates:
+# copy c of template k sits at DISTANCE_FACTORS[c % 4] times the template's distances.
+DISTANCE_FACTORS = (1.0, 0.7, 1.3, 0.85)
+
+
+def register_cost_mode(name: str, entry_point: str) -> None:
+    """Make ``cost_mode=name`` available; ``entry_point`` is ``"module:Class"``."""
+    if not (isinstance(name, str) and name.isidentifier()):
+        raise ValueError(f"cost mode name must be an identifier, got {name!r}")
+    if not (isinstance(entry_point, str) and entry_point.count(":") == 1):
+        raise ValueError(f"entry_point must be 'module:Class', got {entry_point!r}")
+    COST_MODES[name] = entry_point
+
+
+# -- field validation helpers --------------------------------------------------------------
+def _number(name: str, value: Any, lo: float, hi: float, *, lo_open: bool = False) -> None:
+    ok = isinstance(value, int | float | np.integer | np.floating) and not isinstance(value, bool)
+    ok = ok and math.isfinite(value) and (value > lo if lo_open else value >= lo) and value <= hi
+    if not ok:
+        left = "(" if lo_open else "["
+        raise ValueError(f"{name} must be a number in {left}{lo}, {hi}], got {value!r}")
+
+
+def _integer(name: str, value: Any, lo: int, hi: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or not lo <= value <= hi:
+        raise ValueError(f"{name} must be an integer in [{lo}, {hi}], got {value!r}")
+
+
+def _choice(name: str, value: Any, allowed: Sequence[str]) -> None:
+    if value not in allowed:
+        raise ValueError(f"{name} must be one of {list(allowed)}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """K SC³ loops sharing one cell (``shared/notes/model.md`` sections 2-3).
+
+    Loops keep their own plant numbers, cycle ``T_k``, ``rho_k``, ``alpha_k``, powers and
+    distances; they share the cell's ``bandwidth_hz`` (``sum_k B_u,k + B_d,k <= B_max``) and,
+    when ``cpu_mode == "shared"``, the computing center's ``cpu_hz`` (``sum_k f_k <= f_max``);
+    with ``cpu_mode == "per_loop"`` each loop computes on its own ``LoopConfig.cpu_hz``.
+    One env step is one SC³ cycle of every loop (loops with different ``cycle_s`` advance
+    at different real-time rates; each loop's channel is correlated over its own cycle).
+    """
+
+    loops: tuple[LoopConfig, ...]
+    """The loops (virtual users); their ``bandwidth_hz`` field is ignored (the cell's is)."""
+    bandwidth_hz: float = 200e3
+    """Cell (or SC³ slice) bandwidth shared by all loops' UL and DL (Hz)."""
+    cpu_mode: str = "per_loop"
+    """``"per_loop"`` (each loop's ``cpu_hz``) or ``"shared"`` (one pool of ``cpu_hz``)."""
+    cpu_hz: float = 4e9
+    """Shared CPU pool of the computing center (cycles/s); used when ``cpu_mode="shared"``."""
+    path_loss_model: str = "paper"
+    """``"paper"`` (``32.4 + 20 log10 f_MHz + 20 log10 d_km``) or ``"uma"`` (TR 38.901 NLOS)."""
+    shadowing_std_db: float = 8.0
+    """Log-normal shadowing standard deviation (dB); 0 disables it."""
+    shadowing_decorrelation_m: float = 50.0
+    """Gudmundson decorrelation distance (m): shadowing varies only as users move."""
+    fading: str = "rayleigh"
+    """Small-scale fading: ``"none"``, ``"rayleigh"`` or ``"rician"`` (Gauss-Markov in time)."""
+    rician_k_db: float = 6.0
+    """Rician K factor (dB), LOS over diffuse power; used when ``fading="rician"``."""
+    speed_m_per_s: float = 1.5
+    """User speed (m/s): sets the Doppler ``f_D = v f_c / c`` and, with mobility, motion."""
+    duplex: str = "fdd"
+    """``"fdd"``: UL and DL fade independently; ``"tdd"``: reciprocal (the DL reuses the
+    UL's small-scale fading and shadowing; path loss still from each link's distance)."""
+    fading_block_cycles: int = 1
+    """Small-scale fading is held for this many cycles (block fading); 1 = per cycle."""
+    mobility: bool = False
+    """Whether sensors and actuators move (changing distances and shadowing)."""
+    mobility_model: str = "random_direction"
+    """``"random_direction"`` or ``"random_waypoint"``, in the disc ``cell_radius_m``."""
+    cell_radius_m: float = 1500.0
+    """Radius of the disc around the computing center that mobile users stay in (m)."""
+    min_distance_m: float = 20.0
+    """Smallest distance to the computing center mobile users keep (m)."""
+    turn_interval_s: float = 5.0
+    """Random direction: mean time between heading changes (s)."""
+    horizon: int = 200
+    """Episode length in cycles (the env truncates itself there)."""
+    cost_mode: str = "stationary"
+    """Cost model name (:data:`COST_MODES`): ``"stationary"`` or ``"dynamic"``."""
+    unstable_penalty: float = 100.0
+    """Excess cost of an unstable loop-cycle in units of the loop's ``lqr_scale``."""
+    csi_delay: int = 0
+    """0: the observation shows this cycle's gains; 1: the previous cycle's."""
+    csi_noise_std_db: float = 0.0
+    """Standard deviation (dB) of Gaussian noise on the observed gains."""
+    time_control: str = "closed_form"
+    """``"closed_form"`` (Theorem 1 times) or ``"action"`` (the action carries time shares)."""
+    name: str = "custom"
+    """A label (the preset's name, or the file's stem)."""
+
+    def __post_init__(self) -> None:
+        loops = self.loops
+        if isinstance(loops, LoopConfig):
+            loops = (loops,)
+        if not isinstance(loops, Sequence) or isinstance(loops, str):
+            raise ValueError(f"loops must be a non-empty sequence of LoopConfig, got {loops!r}")
+        loops = tuple(loops)
+        if not loops or not all(isinstance(lp, LoopConfig) for lp in loops):
+            raise ValueError("loops must be a non-empty sequence of LoopConfig (1 to 1024 loops)")
+        if len(loops) > 1024:
+            raise ValueError(f"loops must hold 1 to 1024 loops, got {len(loops)}")
+        object.__setattr__(self, "loops", loops)
+        _number("bandwidth_hz", self.bandwidth_hz, 1.0, 1e12)
+        _choice("cpu_mode", self.cpu_mode, CPU_MODES)
+        _number("cpu_hz", self.cpu_hz, 1.0, 1e15)
+        _choice("path_loss_model", self.path_loss_model, PATH_LOSS_MODELS)
+        _number("shadowing_std_db", self.shadowing_std_db, 0.0, 30.0)
+        _number("shadowing_decorrelation_m", self.shadowing_decorrelation_m, 0.0, 1e6, lo_open=True)
+        _choice("fading", self.fading, FADING_MODELS)
+        _number("rician_k_db", self.rician_k_db, -30.0, 40.0)
+        _number("speed_m_per_s", self.speed_m_per_s, 0.0, 150.0)
+        _choice("duplex", self.duplex, DUPLEX_MODES)
+        _integer("fading_block_cycles", self.fading_block_cycles, 1, 1_000_000)
+        if not isinstance(self.mobility, bool | np.bool_):
+            raise ValueError(f"mobility must be True or False, got {self.mobility!r}")
+        _choice("mobility_model", self.mobility_model, MOBILITY_MODELS)
+        _number("min_distance_m", self.min_distance_m, 0.0, 1e6, lo_open=True)
+        _number("cell_radius_m", self.cell_radius_m, self.min_distance_m, 1e7, lo_open=True)
+        _number("turn_interval_s", self.turn_interval_s, 0.0, 1e9, lo_open=True)
+        _integer("horizon", self.horizon, 1, 100_000_000)
+        _choice("cost_mode", self.cost_mode, tuple(COST_MODES))
+        _number("unstable_penalty", self.unstable_penalty, 0.0, 1e12, lo_open=True)
+        _integer("csi_delay", self.csi_delay, 0, 1)
+        _number("csi_noise_std_db", self.csi_noise_std_db, 0.0, 30.0)
+        _choice("time_control", self.time_control, TIME_CONTROLS)
+        if not isinstance(self.name, str):
+            raise ValueError(f"name must be a string, got {self.name!r}")
+        if self.mobility:
+            for field in ("distance_ul_m", "distance_dl_m"):
+                d = np.array([getattr(lp, field) for lp in loops])
+                if np.any(d < self.min_distance_m) or np.any(d > self.cell_radius_m):
+                    raise ValueError(
+                        f"{field} must lie in [min_distance_m, cell_radius_m] = "
+                        f"[{self.min_distance_m}, {self.cell_radius_m}] m with mobility, "
+                        f"got {d.tolist()}"
+                    )
+
+    # -- derived -------------------------------------------------------------------------
+    @property
+    def n_loops(self) -> int:
+        return len(self.loops)
+
+    @property
+    def cpu_shared(self) -> bool:
+        return self.cpu_mode == "shared"
+
+    @property
+    def effective_loops(self) -> tuple[LoopConfig, ...]:
+        """The loops as the cell sees them: ``bandwidth_hz`` set to the cell's (the most a
+        loop can get) and, with a shared CPU, ``cpu_hz`` set to the pool's. An outside
+        allocator can pass these straight to :mod:`sc3env.cycle`."""
+        changes: dict[str, Any] = {"bandwidth_hz": float(self.bandwidth_hz)}
+        if self.cpu_shared:
+            changes["cpu_hz"] = float(self.cpu_hz)
+        return tuple(
+            lp if all(getattr(lp, k) == v for k, v in changes.items()) else lp.replace(**changes)
+            for lp in self.loops
+        )
+
+    def loop_array(self, field: str) -> np.ndarray:
+        """``(K,)`` float array of one per-loop field of :attr:`effective_loops`."""
+        return np.array([float(getattr(lp, field)) for lp in self.effective_loops])
+
+    # -- building ------------------------------------------------------------------------
+    def replace(self, **changes: Any) -> Scenario:
+        """A validated copy with cell fields, per-loop fields and ``n_loops`` overridden.
+
+        Keys: any :class:`Scenario` field; any of :data:`LOOP_FIELDS` or ``loop_cpu_hz``
+        (a scalar for all loops or a length-K sequence); ``n_loops`` (:meth:`resize`, applied
+        first); ``loops`` (LoopConfigs or dicts of LoopConfig fields).
+        """
+        changes = dict(changes)
+        out = self
+        n_loops = changes.pop("n_loops", None)
+        if n_loops is not None:
+            out = out.resize(
+                n_loops,
+                scale_resources="bandwidth_hz" not in changes and "cpu_hz" not in changes,
+            )
+        if "loops" in changes:
+            out = dataclasses.replace(out, loops=_as_loops(changes.pop("loops")))
+        loop_changes = {k: changes.pop(k) for k in list(changes) if k in LOOP_FIELDS}
+        if "loop_cpu_hz" in changes:
+            loop_changes["cpu_hz"] = changes.pop("loop_cpu_hz")
+        if loop_changes:
+            out = dataclasses.replace(out, loops=_broadcast_loops(out.loops, loop_changes))
+        cell = {f.name for f in dataclasses.fields(self)} - {"loops"}
+        unknown = set(changes) - cell
+        if unknown:
+            raise ValueError(
+                f"unknown scenario field(s) {sorted(unknown)}; allowed: n_loops, loops, "
+                f"loop_cpu_hz, {', '.join(LOOP_FIELDS)}, {', '.join(sorted(cell))}"
+            )
+        return dataclasses.replace(out, **changes) if changes else out
+
+    def resize(self, n_loops: int, *, scale_resources: bool = True) -> Scenario:
+        """``n_loops`` loops cycling this scenario's loops as templates, deterministically.
+
+        Loop ``k`` copies template ``k % T``; copy ``c = k // T`` has its distances scaled by
+        ``DISTANCE_FACTORS[c % 4]`` (1, 0.7, 1.3, 0.85; clipped into the mobility disc), so
+        copies do not see identical channels on average. With ``scale_resources`` the cell's
+        bandwidth and shared CPU scale by ``n_loops / T``, keeping the per-loop budget.
+        """
+        _integer("n_loops", n_loops, 1, 1024)
+        t = self.n_loops
+        if n_loops == t:
+            return self
+        loops = []
+        lo, hi = self.min_distance_m, self.cell_radius_m
+        for k in range(n_loops):
+            base = self.loops[k % t]
+            factor = DISTANCE_FACTORS[(k // t) % len(DISTANCE_FACTORS)]
+            if factor != 1.0:
+                du, dd = base.distance_ul_m * factor, base.distance_dl_m * factor
+                if self.mobility:
+                    du, dd = min(max(du, lo), hi), min(max(dd, lo), hi)
+                base = base.replace(distance_ul_m=du, distance_dl_m=dd)
+            loops.append(base)
+        scale = n_loops / t if scale_resources else 1.0
+        return dataclasses.replace(
+            self,
+            loops=tuple(loops),
+            bandwidth_hz=self.bandwidth_hz * scale,
+            cpu_hz=self.cpu_hz * scale,
+        )
+
+    @classmethod
+    def from_name(cls, name: str, **overrides: Any) -> Scenario:
+        """A preset of :data:`PRESETS` by name, with overrides (see :meth:`replace`)."""
+        if name not in PRESETS:
+            raise ValueError(f"scenario must be one of {sorted(PRESETS)} or a file, got {name!r}")
+        return PRESETS[name]().replace(**overrides)
+
+    @classmethod
+    def from_file(cls, path: str | Path, **overrides: Any) -> Scenario:
+        """Load a ``.toml`` or ``.yaml``/``.yml`` file, then apply ``overrides``.
+
+        The file is a mapping of :meth:`replace` keys, plus optional ``preset`` (the preset
+        to start from; otherwise ``default``'s cell with the file's ``loops``) and ``loops``
+        (a list of tables of :class:`LoopConfig` fields, missing ones taking the paper's
+        values). Example (TOML)::
+
+            preset = "default"
+            n_loops = 8
+            fading = "rician"
+            rho = [0.005, 0.002, 0.02, 0.01, 0.005, 0.002, 0.02, 0.01]
+        """
+        path = Path(path)
+        suffix = path.suffix.lower()
+        if suffix == ".toml":
+            with path.open("rb") as fh:
+                data = tomllib.load(fh)
+        elif suffix in (".yaml", ".yml"):
+            import yaml
+
+            with path.open() as fh:
+                data = yaml.safe_load(fh) or {}
+        else:
+            raise ValueError(f"scenario file must end in .toml, .yaml or .yml, got {path}")
+        if not isinstance(data, Mapping):
+            raise ValueError(f"scenario file {path} must hold a mapping, got {type(data)}")
+        data = dict(data)
+        preset = data.pop("preset", "default")
+        data.setdefault("name", path.stem)
+        if "loops" in data and "n_loops" in data:
+            raise ValueError("scenario file: give either loops or n_loops, not both")
+        return cls.from_name(preset).replace(**data).replace(**overrides)
+
+    @classmethod
+    def load(cls, spec: str | Path | Scenario, **overrides: Any) -> Scenario:
+        """A :class:`Scenario` from a preset name, a file path or a Scenario, with overrides."""
+        if isinstance(spec, Scenario):
+            return spec.replace(**overrides)
+        if isinstance(spec, Path) or (
+            isinstance(spec, str) and spec not in PRESETS and Path(spec).suffix
+        ):
+            return cls.from_file(spec, **overrides)
+        if isinstance(spec, str):
+            return cls.from_name(spec, **overrides)
+        raise ValueError(f"scenario must be a preset name, a file path or a Scenario, got {spec!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain numbers and strings (loops as dicts): what results files record."""
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        out["loops"] = [lp.to_dict() for lp in self.loops]
+        return out
+
+
+def _as_loops(value: Any) -> tuple[LoopConfig, ...]:
+    if isinstance(value, LoopConfig | Mapping):
+        value = [value]
+    if not isinstance(value, Sequence) or isinstance(value, str) or not value:
+        raise ValueError(
+            f"loops must be a non-empty sequence of LoopConfig or dicts, got {value!r}"
+        )
+    out = []
+    for item in value:
+        if isinstance(item, LoopConfig):
+            out.append(item)
+        elif isinstance(item, Mapping):
+            out.append(LoopConfig.paper(**dict(item)))
+        else:
+            raise ValueError(f"loops entries must be LoopConfig or dicts, got {item!r}")
+    return tuple(out)
+
+
+def _broadcast_loops(
+    loops: tuple[LoopConfig, ...], changes: Mapping[str, Any]
+) -> tuple[LoopConfig, ...]:
+    k = len(loops)
+    per_loop: list[dict[str, Any]] = [{} for _ in range(k)]
+    for field, value in changes.items():
+        label = "loop_cpu_hz" if field == "cpu_hz" else field
+        if isinstance(value, Sequence | np.ndarray) and not isinstance(value, str):
+            values = list(np.asarray(value).tolist())
+            if len(values) != k:
+                raise ValueError(
+                    f"{label} must be a scalar or a sequence of n_loops={k} values, "
+                    f"got {len(values)}"
+                )
+        else:
+            values = [value] * k
+        for i, v in enumerate(values):
+            per_loop[i][field] = v
+    try:
+        return tuple(lp.replace(**ch) for lp, ch in zip(loops, per_loop, strict=True))
+    except ValueError as err:  # LoopConfig names the field; say it is a per-loop one
+        raise ValueError(f"per-loop field: {err}") from err
+
+
+# -- presets -------------------------------------------------------------------------------
+def _lqr(n_state: int, scale: float) -> dict[str, float]:
+    # Q = I, R = 0, B = I, Sigma_v = sigma^2 I: S = M = I, so n N(v) |det M|^(1/n) =
+    # tr(Sigma_v S) = n sigma^2 (the paper's structure, note section 1).
+    return {"n_state": n_state, "lqr_scale": scale, "lqr_floor": scale}
+
+
+def default_loops() -> tuple[LoopConfig, ...]:
+    """The ``default`` preset's four heterogeneous loops (see :func:`_default`)."""
+    common = {"bandwidth_hz": 200e3, "carrier_hz": 2e9, "noise_psd_dbm_per_hz": -174.0}
+    return (
+        # Vision-guided arm: camera sensing (rho = 0.005), short links, fast cycle.
+        LoopConfig(
+            **common,
+            **_lqr(40, 1.0),
+            log2_det_a=24.0,
+            cycle_s=0.010,
+            rho=0.005,
+            alpha_cycles_per_bit=20.0,
+            cpu_hz=2e9,
+            distance_ul_m=150.0,
+            distance_dl_m=250.0,
+            power_ul_w=0.1,
+            power_dl_w=1.0,
+        ),
+        # Lidar AGV: heavy raw data (rho = 0.002), far away, important (scale 2).
+        LoopConfig(
+            **common,
+            **_lqr(16, 2.0),
+            log2_det_a=12.0,
+            cycle_s=0.020,
+            rho=0.002,
+            alpha_cycles_per_bit=10.0,
+            cpu_hz=1e9,
+            distance_ul_m=800.0,
+            distance_dl_m=600.0,
+            power_ul_w=0.1,
+            power_dl_w=1.0,
+        ),
+        # Drone attitude: light sensing (rho = 0.02), 5 ms cycle, very unstable per state.
+        LoopConfig(
+            **common,
+            **_lqr(30, 0.5),
+            log2_det_a=24.0,
+            cycle_s=0.005,
+            rho=0.02,
+            alpha_cycles_per_bit=50.0,
+            cpu_hz=2e9,
+            distance_ul_m=400.0,
+            distance_dl_m=300.0,
+            power_ul_w=0.2,
+            power_dl_w=0.5,
+        ),
+        # The paper's process loop (n = 100, log2|det A| = 50, rho = 0.01) at 1 km.
+        LoopConfig(**common, **_lqr(100, 1.0), log2_det_a=50.0),
+    )
+
+
+def _paper() -> Scenario:
+    """The paper's single loop (Section IV) on a static channel: 1 MHz, 1 GHz, 1 km, no
+    fading, no shadowing, no mobility."""
+    return Scenario(
+        loops=(LoopConfig.paper(),),
+        bandwidth_hz=1e6,
+        cpu_mode="per_loop",
+        cpu_hz=1e9,
+        shadowing_std_db=0.0,
+        fading="none",
+        speed_m_per_s=0.0,
+        name="paper",
+    )
+
+
+def _default() -> Scenario:
+    """Four heterogeneous loops in a 200 kHz SC³ slice at 2 GHz: paper path loss, 8 dB
+    log-normal shadowing (static unless users move), Rayleigh fading correlated over cycles
+    at pedestrian speed (1.5 m/s: ``f_D = 10 Hz``), FDD, per-loop CPUs, horizon 200.
+
+    Chosen so that allocation matters and excess costs at the optimum are O(0.1-10): the
+    margins ``D - log2|det A|`` the cell affords are of order ``n/2`` bits. Measured in the
+    env over 50 episodes (10 000 cycles, ``baselines.joint`` as the oracle on the true
+    gains): the joint optimum's mean summed excess is 2.04 (per loop 0.28-0.61), the equal
+    split of all 2K links' 62.9 (8.4% of its loop-cycles unstable), a 97% reduction; the
+    joint optimum leaves some loop unstable in 0.07% of cycles (deep fades). Checked,
+    on 3 episodes, in ``tests/test_scenario.py``."""
+    return Scenario(loops=default_loops(), bandwidth_hz=200e3, cpu_hz=6e9, name="default")
+
+
+def _dense() -> Scenario:
+    """16 loops: the default's four templates cycled with distance factors (1, 0.7, 1.3,
+    0.85), 800 kHz (the default's 50 kHz per loop)."""
+    return dataclasses.replace(_default().resize(16), name="dense")
+
+
+PRESETS: dict[str, Callable[[], Scenario]] = {
+    "default": _default,
+    "dense": _dense,
+    "paper": _paper,
+}
+"""Preset factories by name."""

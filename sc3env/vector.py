@@ -1,0 +1,201 @@
+"""Batched twin of :class:`sc3env.env.MultiLoopEnv`: N envs x K loops in numpy.
+
+``gym.make_vec("sc3env/MultiLoop-v0", num_envs=N, vectorization_mode="vector_entry_point")``.
+Sub-env ``i`` draws from its own ``np_random`` exactly as a single env does, so the vector
+env reset with ``seed=[s_0, ..., s_{N-1}]`` (or ``seed=s``, meaning ``s + i``, as Gymnasium's
+``SyncVectorEnv``) reproduces N single envs reset with those seeds, observation for
+observation and reward for reward.
+
+Autoreset mode ``NEXT_STEP`` (Gymnasium 1.x): the step after a sub-env truncates resets
+it, returning its first observation with reward 0, ``terminated = truncated = False``, and
+masked-out info. All sub-envs share the horizon and never terminate, so they truncate
+and reset together (one counter serves all).
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import numpy as np
+from gymnasium import spaces
+from gymnasium.utils import seeding
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from sc3env.action import action_to_allocation
+from sc3env.config import LoopConfig
+from sc3env.env import (
+    _allocation_to_action,
+    _check_action,
+    _Core,
+    _core_for_options,
+    _scenario_from_kwargs,
+    gain_center_db,
+    render_ansi,
+    render_rgb,
+)
+from sc3env.scenario import Scenario
+
+__all__ = ["MultiLoopVectorEnv"]
+
+
+class MultiLoopVectorEnv(VectorEnv):
+    """N :class:`~sc3env.env.MultiLoopEnv` in lockstep, batched over ``(N, K)`` arrays.
+
+    Arguments are those of :class:`~sc3env.env.MultiLoopEnv` plus ``num_envs``. Observations
+    are ``(N, obs_dim)`` float32, rewards ``(N,)`` float64, and ``info`` holds the per-loop
+    keys of the single env as ``(N, K)`` arrays, each with its Gymnasium ``_key`` mask.
+    """
+
+    metadata: ClassVar[dict[str, Any]] = {
+        "render_modes": ["ansi", "rgb_array"],
+        "render_fps": 10,
+        "autoreset_mode": AutoresetMode.NEXT_STEP,
+    }
+
+    def __init__(
+        self,
+        num_envs: int = 1,
+        *,
+        n_loops: int | None = None,
+        scenario: str | Scenario = "default",
+        cost_mode: str | None = None,
+        time_control: str | None = None,
+        render_mode: str | None = None,
+        max_episode_steps: int | None = None,
+        **overrides: Any,
+    ) -> None:
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(
+                f"render_mode must be one of {self.metadata['render_modes']} or None, "
+                f"got {render_mode!r}"
+            )
+        if max_episode_steps is not None:
+            overrides["horizon"] = max_episode_steps
+        self.num_envs = num_envs
+        self.render_mode = render_mode
+        self._base_scenario = _scenario_from_kwargs(
+            scenario, n_loops, cost_mode, time_control, overrides
+        )
+        self.gain_center_db = gain_center_db(self._base_scenario)
+        self._batch = (num_envs,)
+        self._core = _Core(self._base_scenario, self._batch, self.gain_center_db)
+        k = self._core.k
+        self.single_action_space = spaces.Box(
+            -1.0, 1.0, self._core.action_shape[1:], dtype=np.float32
+        )
+        self.action_space = batch_space(self.single_action_space, num_envs)
+        self.single_observation_space = spaces.Box(-1.0, 1.0, (self._core.n_obs,), dtype=np.float32)
+        self.observation_space = batch_space(self.single_observation_space, num_envs)
+        self._env_rngs: list[np.random.Generator] | None = None
+        self._needs_reset = False
+        self._k = k
+
+    # -- views ---------------------------------------------------------------------------
+    @property
+    def scenario(self) -> Scenario:
+        return self._core.scenario
+
+    @property
+    def loops(self) -> tuple[LoopConfig, ...]:
+        return self._core.scenario.effective_loops
+
+    @property
+    def current_gain_ul(self) -> np.ndarray:
+        """``(N, K)`` true UL gains of the cycle the next action applies to."""
+        return self._core.current_gains[:, : self._k]
+
+    @property
+    def current_gain_dl(self) -> np.ndarray:
+        return self._core.current_gains[:, self._k :]
+
+    @property
+    def entropy_state(self) -> np.ndarray | None:
+        entropy = getattr(self._core.cost, "entropy", None)
+        return None if entropy is None else entropy.copy()
+
+    def action_to_allocation(self, action: np.ndarray) -> dict[str, np.ndarray]:
+        c = self._core.consts
+        return action_to_allocation(
+            action,
+            n_loops=self._k,
+            bandwidth_hz=c.bandwidth_hz,
+            cpu_hz=c.cpu_pool_hz if self._core.cpu_shared else c.cpu_hz,
+            cpu_shared=self._core.cpu_shared,
+            time_control=self.scenario.time_control,
+            cycle_s=c.cycle_s,
+        )
+
+    def allocation_to_action(
+        self,
+        bandwidth_ul_hz: np.ndarray,
+        bandwidth_dl_hz: np.ndarray,
+        *,
+        cpu_hz: np.ndarray | None = None,
+        time_fractions: np.ndarray | None = None,
+    ) -> np.ndarray:
+        return _allocation_to_action(
+            self._core, bandwidth_ul_hz, bandwidth_dl_hz, cpu_hz, time_fractions
+        )
+
+    # -- API -----------------------------------------------------------------------------
+    def reset(
+        self,
+        *,
+        seed: int | list[int | None] | None = None,
+        options: dict[str, Any] | None = None,
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        if seed is None:
+            seeds: list[int | None] = [None] * self.num_envs
+        elif isinstance(seed, int | np.integer):
+            seeds = [int(seed) + i for i in range(self.num_envs)]
+            super().reset(seed=int(seed))
+        else:
+            seeds = list(seed)
+            if len(seeds) != self.num_envs:
+                raise ValueError(f"seed must be an int or a list of {self.num_envs} seeds")
+        if self._env_rngs is None:
+            self._env_rngs = [seeding.np_random(s)[0] for s in seeds]
+        else:
+            for i, s in enumerate(seeds):
+                if s is not None:
+                    self._env_rngs[i] = seeding.np_random(s)[0]
+        self._core = _core_for_options(
+            self._core, self._base_scenario, options, self._batch, self.gain_center_db
+        )
+        self._needs_reset = False
+        return self._core.begin(self._env_rngs), {}
+
+    def step(
+        self, actions: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        if self._env_rngs is None:
+            raise RuntimeError("call reset() before step()")
+        a = _check_action(actions, self._core.action_shape)
+        if self._needs_reset:
+            # NEXT_STEP autoreset: every sub-env truncated on the last step (shared horizon).
+            self._needs_reset = False
+            self._core = _core_for_options(
+                self._core, self._base_scenario, None, self._batch, self.gain_center_db
+            )
+            obs = self._core.begin(self._env_rngs)
+            zeros = np.zeros(self.num_envs)
+            false = np.zeros(self.num_envs, dtype=bool)
+            return obs, zeros, false, false.copy(), {}
+        obs, reward, info = self._core.step(a)
+        done = self._core.t >= self._core.horizon
+        self._needs_reset = done
+        truncated = np.full(self.num_envs, done)
+        terminated = np.zeros(self.num_envs, dtype=bool)
+        mask = np.ones(self.num_envs, dtype=bool)
+        info.update({"_" + key: mask for key in list(info)})
+        return obs, reward, terminated, truncated, info
+
+    def render(self) -> tuple[Any, ...] | None:
+        if self.render_mode is None:
+            return None
+        if self.render_mode == "ansi":
+            return (render_ansi(self._core),)
+        return (render_rgb(self._core),)
