@@ -53,11 +53,40 @@ import numpy as np
 from baselines.p3 import inverse_rate_derivatives, solve_p3
 from sc3env.config import LoopConfig
 
-__all__ = ["JointProblem", "JointSolution", "bandwidth_for_task_bits", "solve_joint"]
+__all__ = [
+    "JointProblem",
+    "JointSolution",
+    "bandwidth_for_task_bits",
+    "loop_parameter_arrays",
+    "solve_joint",
+]
 
 _LN2 = float(np.log(2.0))
 _ARMIJO = 0.1
 _NEWTON_TOL = 1e-15
+
+
+_LOOP_FIELDS = (
+    "power_ul_w",
+    "power_dl_w",
+    "noise_w_per_hz",
+    "rho",
+    "alpha_cycles_per_bit",
+    "cycle_s",
+    "n_state",
+    "log2_det_a",
+    "lqr_scale",
+    "det_m_root",
+    "noise_entropy_power",
+    "gain_ul",
+    "gain_dl",
+    "cpu_hz",
+)
+
+
+def loop_parameter_arrays(loops: Sequence[LoopConfig]) -> dict[str, np.ndarray]:
+    """The per-loop numbers the joint problem reads, as ``(K,)`` arrays (cacheable)."""
+    return {f: np.array([getattr(lp, f) for lp in loops], dtype=float) for f in _LOOP_FIELDS}
 
 
 @dataclass(frozen=True)
@@ -155,32 +184,19 @@ class JointProblem:
         cost_mode: str = "stationary",
         penalty: np.ndarray | float | None = None,
         entropy_state: np.ndarray | None = None,
+        params: dict[str, np.ndarray] | None = None,
     ) -> JointProblem:
         """Build the problem of one cell from loop configs and (optionally) current gains.
 
         ``gain_ul``/``gain_dl`` may carry leading batch dims ``(N, K)``; they default to the
         loops' path-loss gains. ``entropy_state`` (dynamic mode) is each loop's ``N_i``.
+        ``params``: :func:`loop_parameter_arrays` of ``loops``, if the caller caches it.
         """
-        arr = {
-            f: np.array([getattr(lp, f) for lp in loops], dtype=float)
-            for f in (
-                "power_ul_w",
-                "power_dl_w",
-                "noise_w_per_hz",
-                "rho",
-                "alpha_cycles_per_bit",
-                "cycle_s",
-                "n_state",
-                "log2_det_a",
-                "lqr_scale",
-                "det_m_root",
-                "noise_entropy_power",
-            )
-        }
-        g_u = np.array([lp.gain_ul for lp in loops]) if gain_ul is None else np.asarray(gain_ul)
-        g_d = np.array([lp.gain_dl for lp in loops]) if gain_dl is None else np.asarray(gain_dl)
+        arr = loop_parameter_arrays(loops) if params is None else params
+        g_u = arr["gain_ul"] if gain_ul is None else np.asarray(gain_ul)
+        g_d = arr["gain_dl"] if gain_dl is None else np.asarray(gain_dl)
         if cpu_hz is None:
-            cpu_hz = np.array([lp.cpu_hz for lp in loops], dtype=float)
+            cpu_hz = arr["cpu_hz"]
         log_coef = None
         if cost_mode == "dynamic":
             ent = arr["noise_entropy_power"] if entropy_state is None else entropy_state
@@ -483,13 +499,29 @@ def _split_point(prob: JointProblem, served: np.ndarray, w: np.ndarray, y: np.nd
     return np.stack(parts, axis=-1)
 
 
-def _required_bandwidth(prob: JointProblem, y: np.ndarray | None) -> np.ndarray:
-    """Bandwidth each loop needs to beat its penalty (or to be stable, without one)."""
+def _required_bandwidth(
+    prob: JointProblem, y: np.ndarray | None, mask: np.ndarray | None = None
+) -> np.ndarray:
+    """Bandwidth each loop needs to beat its penalty (or to be stable, without one); only
+    where ``mask`` (NaN elsewhere)."""
     gam = _gamma(prob, y)[0]
     d_req = _penalty_task_bits(prob)
     # Strictly inside: the stable domain is open (D > a) and the cap is tight at D_P.
     d_req = d_req + 1e-9 * np.maximum(1.0, np.abs(d_req))
-    return bandwidth_for_task_bits(prob.c_ul_hz, prob.c_dl_hz, prob.rho, gam, prob.cycle_s, d_req)
+    if mask is None:
+        return bandwidth_for_task_bits(
+            prob.c_ul_hz, prob.c_dl_hz, prob.rho, gam, prob.cycle_s, d_req
+        )
+    out = np.full(prob.shape, np.nan)
+    out[mask] = bandwidth_for_task_bits(
+        prob.c_ul_hz[mask],
+        prob.c_dl_hz[mask],
+        prob.rho[mask],
+        gam[mask],
+        prob.cycle_s[mask],
+        d_req[mask],
+    )
+    return out
 
 
 def _greedy_served(w_req: np.ndarray, bandwidth: np.ndarray, allowed: np.ndarray) -> np.ndarray:
@@ -742,11 +774,22 @@ def _solve_joint(prob: JointProblem) -> JointSolution:
     doubt = np.any(allowed & ~(d_try > need), axis=1)
     w_req = None
     if np.any(doubt):
-        w_req = _required_bandwidth(prob, _cpu_share(prob, served))
-        greedy = _greedy_served(w_req, prob.bandwidth_hz, allowed)
-        served = np.where(doubt[:, None], greedy, served)
+        # Only the loops short at equal shares need their requirement computed: the others
+        # need at most their equal share. If that estimate fits, every allowed loop fits.
+        share = np.broadcast_to(prob.bandwidth_hz[:, None] / n_allowed, prob.shape)
+        short = allowed & ~(d_try > need) & doubt[:, None]
+        w_est = np.where(short, _required_bandwidth(prob, _cpu_share(prob, served), short), share)
+        w_est = np.where(allowed, w_est, 0.0)
+        fits = w_est.sum(axis=1) < prob.bandwidth_hz * (1.0 - 1e-9)
+        w_req = w_est
+        if not np.all(fits | ~doubt):
+            w_full = _required_bandwidth(prob, _cpu_share(prob, served))
+            greedy = _greedy_served(w_full, prob.bandwidth_hz, allowed)
+            redo = doubt & ~fits
+            served = np.where(redo[:, None], greedy, served)
+            w_req = np.where(redo[:, None], w_full, w_est)
         if prob.cpu_shared:
-            w_req = None  # CPU shares changed with the served set
+            w_req = None  # CPU shares may have changed with the served set
     x, nu, it = _solve_served(prob, served, w_req)
     cost, d = _objective(prob, x, served)
     gap = np.zeros(n)

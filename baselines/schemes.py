@@ -32,7 +32,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from baselines.joint import JointProblem, solve_joint
+from baselines.joint import JointProblem, loop_parameter_arrays, solve_joint
 from baselines.p3 import solve_p3
 from baselines.static5g import STATIC_TIME_FRACTIONS
 from baselines.sumrate import sum_rate_batch
@@ -224,7 +224,14 @@ class JointOptimal(Scheme):
     name = "JointOptimal"
     privileged = True
 
+    _params_key: tuple[int, ...] | None = None
+    _params: dict[str, np.ndarray] | None = None
+
     def allocate(self, state: CellState) -> dict[str, np.ndarray]:
+        # Per-loop constants change only with the scenario: cache them (K can be 1000s).
+        key = tuple(id(lp) for lp in state.loops)
+        if key != self._params_key:
+            self._params_key, self._params = key, loop_parameter_arrays(state.loops)
         prob = JointProblem.from_loops(
             state.loops,
             bandwidth_hz=state.bandwidth_hz,
@@ -235,6 +242,7 @@ class JointOptimal(Scheme):
             cost_mode=state.cost_mode,
             penalty=state.penalty,
             entropy_state=state.entropy_state,
+            params=self._params,
         )
         sol = solve_joint(prob)
         self.last_solution = sol

@@ -15,6 +15,7 @@ applies keyword overrides. Every field is validated on construction; a bad value
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import tomllib
 from collections.abc import Callable, Mapping, Sequence
@@ -222,7 +223,7 @@ class Scenario:
     def cpu_shared(self) -> bool:
         return self.cpu_mode == "shared"
 
-    @property
+    @functools.cached_property
     def effective_loops(self) -> tuple[LoopConfig, ...]:
         """The loops as the cell sees them: ``bandwidth_hz`` set to the cell's (the most a
         loop can get) and, with a shared CPU, ``cpu_hz`` set to the pool's. An outside
