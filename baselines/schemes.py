@@ -216,9 +216,11 @@ class JointOptimal(Scheme):
     """Exact per-cycle optimum of the reward over all loops (oracle: reads the true channel).
 
     Stationary mode: minimizes ``sum_k min(excess_k, penalty_k)``; dynamic mode: the myopic
-    next-cycle excess of the entropy-power recursion. See :mod:`baselines.joint` for the
-    method and the proof of optimality (``last_solution.optimality_gap``). Loops given up
-    receive the env's smallest reachable share.
+    next-cycle excess of the entropy-power recursion; simulated mode: the stationary bound
+    (the simulated plant has no closed form; the bound is what it is measured against).
+    See :mod:`baselines.joint` for the method and the proof of optimality
+    (``last_solution.optimality_gap``). Loops given up receive the env's smallest reachable
+    share.
     """
 
     name = "JointOptimal"
@@ -239,9 +241,10 @@ class JointOptimal(Scheme):
             gain_dl=state.gain_dl,
             cpu_hz=state.cpu_hz,
             cpu_shared=state.cpu_shared,
-            cost_mode=state.cost_mode,
+            # The simulated plant has no closed form: optimize the bound it is measured against.
+            cost_mode="dynamic" if state.cost_mode == "dynamic" else "stationary",
             penalty=state.penalty,
-            entropy_state=state.entropy_state,
+            entropy_state=state.entropy_state if state.cost_mode == "dynamic" else None,
             params=self._params,
         )
         sol = solve_joint(prob)

@@ -39,12 +39,14 @@ __all__ = [
 COST_MODES: dict[str, str] = {
     "stationary": "sc3env.env:StationaryCost",
     "dynamic": "sc3env.env:DynamicCost",
+    "simulated": "sc3env.plant_sim:SimulatedCostModel",
 }
 """Cost models by name -> ``"module:Class"`` entry point (resolved lazily by the env).
 
-A new model (for example a simulated plant in ``sc3env/plant_sim.py``) is one line:
-``register_cost_mode("simulated", "sc3env.plant_sim:SimulatedCost")`` or an entry here; the
-class follows :class:`sc3env.env.CostModel`."""
+``simulated`` runs a real quantized control loop per loop (``sc3env/plant_sim.py``): the
+measured cost of a linear plant with an actual code of at most ``D`` bits per cycle. A new
+model is one line, ``register_cost_mode(name, "module:Class")`` or an entry here; the class
+follows :class:`sc3env.env.CostModel`."""
 
 PATH_LOSS_MODELS = ("paper", "uma")
 FADING_MODELS = ("none", "rayleigh", "rician")
