@@ -1,9 +1,16 @@
-"""Learning schedulers: stable-baselines3 algorithms, their hyperparameters, save and load."""
+"""Learning schedulers: stable-baselines3 algorithms, their hyperparameters, save and load.
+
+``agents.trained/`` holds the shipped agents (``load_agent("agents/trained/<name>")``);
+``agents.callbacks`` the held-out evaluation that ``train.py`` runs while training.
+"""
 
 from agents.factory import (
     ALGOS,
     ENV_ID,
+    REWARD_TRANSFORMS,
+    RewardTransform,
     TrainedAgent,
+    apply_overrides,
     load_agent,
     load_hyperparams,
     make_model,
@@ -14,7 +21,10 @@ from agents.factory import (
 __all__ = [
     "ALGOS",
     "ENV_ID",
+    "REWARD_TRANSFORMS",
+    "RewardTransform",
     "TrainedAgent",
+    "apply_overrides",
     "load_agent",
     "load_hyperparams",
     "make_model",

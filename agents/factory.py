@@ -1,8 +1,9 @@
 """stable-baselines3 algorithms for sc3env: hyperparameters, vectorized envs, save and load.
 
 Hyperparameters live in ``agents/hyperparams.yaml`` keyed by env id, algorithm and scenario
-(RL Baselines3 Zoo style): the ``default`` entry applies to every scenario; a scenario's own
-entry, and then ``<scenario>:<cost_mode>``, override it key by key.
+(RL Baselines3 Zoo style): the ``default`` entry applies to every scenario, then
+``default:<cost_mode>`` to every scenario in that cost mode; a scenario's own entry, and then
+``<scenario>:<cost_mode>``, override them key by key.
 
 A saved agent is a folder with ``model.zip``, ``vecnormalize.pkl`` (when normalization is on)
 and ``config.json`` (everything needed to rebuild the env and repeat the run). Loading it
@@ -23,10 +24,12 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+import torch
 import yaml
 from stable_baselines3 import A2C, PPO, SAC, TD3
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.utils import LinearSchedule
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecNormalize
 
 import sc3env  # noqa: F401  (registers the env ids)
@@ -34,19 +37,35 @@ import sc3env  # noqa: F401  (registers the env ids)
 __all__ = [
     "ALGOS",
     "ENV_ID",
+    "REWARD_TRANSFORMS",
+    "RewardTransform",
     "TrainedAgent",
+    "apply_overrides",
+    "atomic_write_text",
     "load_agent",
     "load_hyperparams",
     "make_model",
     "make_vec_env",
+    "resolve_algo_kwargs",
     "save_agent",
 ]
 
 ENV_ID = "sc3env/MultiLoop-v0"
 ALGOS: dict[str, type[BaseAlgorithm]] = {"ppo": PPO, "sac": SAC, "td3": TD3, "a2c": A2C}
 HYPERPARAMS_PATH = Path(__file__).with_name("hyperparams.yaml")
+_UMASK = os.umask(0)
+os.umask(_UMASK)
 # Keys of a hyperparameter entry that configure the run rather than the algorithm.
-RUN_KEYS = ("n_envs", "normalize", "policy")
+RUN_KEYS = ("n_envs", "normalize", "policy", "reward_transform")
+REWARD_TRANSFORMS = ("none", "log", "sqrt")
+"""Training-reward transforms (:class:`RewardTransform`); evaluation always uses the env's."""
+ACTIVATIONS: dict[str, type[torch.nn.Module]] = {
+    "tanh": torch.nn.Tanh,
+    "relu": torch.nn.ReLU,
+    "elu": torch.nn.ELU,
+    "silu": torch.nn.SiLU,
+    "gelu": torch.nn.GELU,
+}
 
 
 def load_hyperparams(
@@ -67,14 +86,70 @@ def load_hyperparams(
     except KeyError:
         raise ValueError(f"no hyperparameters for {env_id!r}/{algo!r} in {path}") from None
     merged: dict[str, Any] = {}
-    for key in ("default", scenario, f"{scenario}:{cost_mode}"):
+    keys = ["default", f"default:{cost_mode}", scenario, f"{scenario}:{cost_mode}"]
+    for key in dict.fromkeys(keys):  # in order, each once
         merged.update(copy.deepcopy(per_algo.get(key) or {}))
     return merged
 
 
-def _env_factory(env_kwargs: dict[str, Any], seed: int, rank: int) -> Callable[[], gym.Env]:
+def apply_overrides(hyper: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
+    """``hyper`` with ``overrides`` applied; dotted keys reach into nested dicts
+    (``policy_kwargs.log_std_init``)."""
+    out = copy.deepcopy(hyper)
+    for key, value in overrides.items():
+        node = out
+        *parents, leaf = key.split(".")
+        for part in parents:
+            child = node.get(part)
+            if not isinstance(child, dict):
+                child = {}
+                node[part] = child
+            node = child
+        node[leaf] = value
+    return out
+
+
+class RewardTransform(gym.Wrapper):
+    """Training reward ``-log(epsilon - r)`` (``"log"``) or ``-sqrt(-r)`` (``"sqrt"``), with
+    ``r = -sum_k excess_k / K <= 0`` the env's reward.
+
+    Each is a strictly increasing map of the reward. Where the reward is a deterministic
+    function of the observation and the action (stationary mode with exact, current CSI: the
+    default) and ``gamma = 0`` (a contextual bandit), the optimal policy is unchanged; only
+    the landscape is reshaped: the unstable plateau (costs up to 100x the optimum) and the
+    optimum's neighbourhood get comparable gradient scales. Measured on ``default`` (PPO,
+    1M steps, 50 held-out seeds): ``"log"`` reaches the bar's precision on typical cycles
+    fastest; none of ``"none"``, ``"sqrt"``, ``"log"`` learns the rare deep-fade cycles that
+    dominate the mean gap (all ~8%; ``agents/trained/*/README.md``). Not valid for the dynamic
+    mode (the return, not the per-step reward, counts there). The env's reward is kept in
+    ``info["env_reward"]``; evaluation never sees the transform.
+    """
+
+    def __init__(self, env: gym.Env, kind: str = "log", epsilon: float = 1e-3) -> None:
+        super().__init__(env)
+        if kind not in REWARD_TRANSFORMS:
+            raise ValueError(f"reward_transform must be one of {REWARD_TRANSFORMS}, got {kind!r}")
+        self.kind = kind
+        self.epsilon = float(epsilon)
+
+    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        info["env_reward"] = reward
+        if self.kind == "log":
+            reward = -float(np.log(self.epsilon - float(reward)))
+        elif self.kind == "sqrt":
+            reward = -float(np.sqrt(max(-float(reward), 0.0)))
+        return obs, reward, terminated, truncated, info
+
+
+def _env_factory(
+    env_kwargs: dict[str, Any], seed: int, rank: int, reward_transform: str = "none"
+) -> Callable[[], gym.Env]:
     def make() -> gym.Env:
-        env = Monitor(gym.make(ENV_ID, **env_kwargs))
+        # Monitor inside the transform: episode statistics stay in the env's reward.
+        env: gym.Env = Monitor(gym.make(ENV_ID, **env_kwargs))
+        if reward_transform != "none":
+            env = RewardTransform(env, reward_transform)
         env.reset(seed=seed + rank)
         env.action_space.seed(seed + rank)
         return env
@@ -90,12 +165,18 @@ def make_vec_env(
     subprocess: bool = False,
     normalize: dict[str, Any] | None = None,
     training: bool = True,
+    reward_transform: str = "none",
 ) -> VecEnv:
     """``n_envs`` copies of the env (env ``i`` seeded ``seed + i``), optionally in worker
-    processes, optionally wrapped in ``VecNormalize``."""
+    processes, optionally wrapped in ``VecNormalize``; ``reward_transform`` see
+    :class:`RewardTransform`."""
     if n_envs < 1:
         raise ValueError(f"n_envs must be >= 1, got {n_envs}")
-    fns = [_env_factory(env_kwargs, seed, i) for i in range(n_envs)]
+    if reward_transform not in REWARD_TRANSFORMS:
+        raise ValueError(
+            f"reward_transform must be one of {REWARD_TRANSFORMS}, got {reward_transform!r}"
+        )
+    fns = [_env_factory(env_kwargs, seed, i, reward_transform) for i in range(n_envs)]
     venv: VecEnv = SubprocVecEnv(fns, start_method="fork") if subprocess else DummyVecEnv(fns)
     venv.seed(seed)
     if normalize:
@@ -112,8 +193,13 @@ def make_model(
     tensorboard_log: str | None = None,
     device: str = "cpu",
 ) -> BaseAlgorithm:
-    """Build the SB3 model from merged hyperparameters (run keys removed)."""
-    kwargs = {k: v for k, v in hyper.items() if k not in RUN_KEYS}
+    """Build the SB3 model from merged hyperparameters (run keys removed).
+
+    Strings ``"lin_<x>"`` for ``learning_rate``/``clip_range`` are linear schedules from
+    ``x`` to 0 (Zoo style); ``policy_kwargs.activation_fn`` may name an activation
+    (:data:`ACTIVATIONS`).
+    """
+    kwargs = resolve_algo_kwargs(hyper)
     return ALGOS[algo](
         hyper.get("policy", "MlpPolicy"),
         venv,
@@ -125,6 +211,27 @@ def make_model(
     )
 
 
+def resolve_algo_kwargs(hyper: dict[str, Any]) -> dict[str, Any]:
+    """The algorithm's keyword arguments: run keys dropped, schedules and names resolved."""
+    kwargs = {k: copy.deepcopy(v) for k, v in hyper.items() if k not in RUN_KEYS}
+    for key in ("learning_rate", "clip_range"):
+        value = kwargs.get(key)
+        if isinstance(value, str) and value.startswith("lin_"):
+            kwargs[key] = LinearSchedule(float(value[4:]), 0.0, 1.0)
+    pk = kwargs.get("policy_kwargs")
+    if isinstance(pk, dict) and isinstance(pk.get("activation_fn"), str):
+        name = pk["activation_fn"].lower()
+        if name not in ACTIVATIONS:
+            raise ValueError(f"activation_fn must be one of {sorted(ACTIVATIONS)}, got {name!r}")
+        pk["activation_fn"] = ACTIVATIONS[name]
+    return kwargs
+
+
+def atomic_write_text(path: str | Path, text: str) -> None:
+    """Write ``text`` to ``path`` atomically."""
+    _atomic_write_bytes(Path(path), lambda tmp: Path(tmp).write_text(text))
+
+
 def _atomic_write_bytes(path: Path, write: Callable[[str], None]) -> None:
     """Write through a temporary file in the same folder, then rename (atomic on POSIX)."""
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -132,6 +239,7 @@ def _atomic_write_bytes(path: Path, write: Callable[[str], None]) -> None:
     os.close(fd)
     try:
         write(tmp)
+        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; publish as open() would
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

@@ -1,14 +1,25 @@
-# Per-algorithm hyperparameters, keyed by env id and then scenario (RL Baselines3 Zoo style).
-# "default" applies to any scenario without its own entry; a scenario entry overrides it.
-# Keys other than policy_kwargs/normalize/n_envs are passed to the SB3 algorithm.
+# Per-algorithm hyperparameters, keyed by env id, algorithm and then scenario (RL Baselines3
+# Zoo style). "default" applies to every scenario, "default:<cost_mode>" to every scenario in
+# that cost mode; a scenario's own entry, and then "<scenario>:<cost_mode>", override them
+# key by key.
+#
+# Run keys (not passed to the algorithm): n_envs, normalize (VecNormalize kwargs; its gamma
+# defaults to the algorithm's), policy, reward_transform ("none" | "log", see
+# agents.factory.RewardTransform: stationary mode only). "lin_<x>" for learning_rate /
+# clip_range is a linear schedule from x to 0.
+#
+# Problem structure: in stationary mode the channels are exogenous (the action does not
+# influence the future), so each cycle is a contextual bandit: gamma = 0 is exact. In the
+# dynamic mode the entropy state carries over: gamma > 0.
 sc3env/MultiLoop-v0:
   ppo:
     default:
       n_envs: 8
       normalize: {norm_obs: true, norm_reward: true, clip_obs: 10.0}
       policy: MlpPolicy
+      reward_transform: none
       n_steps: 256
-      batch_size: 256
+      batch_size: 512
       n_epochs: 10
       learning_rate: 3.0e-4
       gamma: 0.9
@@ -17,40 +28,70 @@ sc3env/MultiLoop-v0:
       ent_coef: 0.0
       vf_coef: 0.5
       max_grad_norm: 0.5
-      policy_kwargs: {net_arch: {pi: [128, 128], vf: [128, 128]}, log_std_init: -1.0}
+      policy_kwargs: {net_arch: {pi: [128, 128], vf: [128, 128]}, log_std_init: -1.5}
+    default:stationary:
+      # A contextual bandit: gamma = 0. The log reward transform (same argmax) reached +0.6%
+      # on the eval seeds by 500k steps (env reward: +2.3% at 1M); rare deep-fade cycles
+      # keep the 50-seed gap at ~8% either way (agents/trained/ppo_default_stationary/).
+      gamma: 0.0
+      gae_lambda: 0.0
+      reward_transform: log
+      learning_rate: lin_3.0e-4
+    default:dynamic:
+      # The entropy state carries over but contracts fast (~0.3 per cycle near the optimum):
+      # gamma 0.5 with a decaying rate tied myopic JointOptimal (+0.09% on 50 seeds, 1M
+      # steps); gamma 0.9 at a constant 3e-4 drifted to +2.5%.
+      gamma: 0.5
+      learning_rate: lin_3.0e-4
   sac:
     default:
-      n_envs: 4
+      n_envs: 8
       normalize: {norm_obs: true, norm_reward: false, clip_obs: 10.0}
       policy: MlpPolicy
-      learning_rate: 3.0e-4
-      buffer_size: 200000
-      learning_starts: 2000
-      batch_size: 256
+      reward_transform: none
+      learning_rate: 1.0e-3
+      buffer_size: 300000
+      learning_starts: 5000
+      batch_size: 512
       tau: 0.01
       gamma: 0.9
       train_freq: 1
-      gradient_steps: 1
+      gradient_steps: 2
       ent_coef: auto
-      policy_kwargs: {net_arch: [256, 256]}
+      policy_kwargs: {net_arch: [128, 128]}
+    default:stationary:
+      gamma: 0.0
+      reward_transform: log
+      target_entropy: -24.0
   td3:
     default:
-      n_envs: 4
+      n_envs: 8
       normalize: {norm_obs: true, norm_reward: false, clip_obs: 10.0}
       policy: MlpPolicy
+      reward_transform: none
       learning_rate: 1.0e-3
-      buffer_size: 200000
-      learning_starts: 2000
-      batch_size: 256
+      buffer_size: 300000
+      learning_starts: 5000
+      batch_size: 512
       gamma: 0.9
-      policy_kwargs: {net_arch: [256, 256]}
+      train_freq: 1
+      gradient_steps: 2
+      policy_kwargs: {net_arch: [128, 128]}
+    default:stationary:
+      gamma: 0.0
+      reward_transform: log
   a2c:
     default:
       n_envs: 8
       normalize: {norm_obs: true, norm_reward: true, clip_obs: 10.0}
       policy: MlpPolicy
+      reward_transform: none
       n_steps: 16
       learning_rate: 7.0e-4
       gamma: 0.9
       gae_lambda: 0.9
       policy_kwargs: {net_arch: [128, 128]}
+    default:stationary:
+      gamma: 0.0
+      gae_lambda: 0.0
+      reward_transform: log

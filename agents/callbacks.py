@@ -1,0 +1,365 @@
+"""Held-out evaluation while training: the agent's summed excess cost and its gap to
+:class:`~baselines.schemes.JointOptimal` on fixed seeds, TensorBoard scalars, a CSV history,
+a learning-curve PNG and atomic checkpoints.
+
+Every policy runs on ``reset(seed=s)`` for the same seeds ``s`` (common random numbers: the
+channel trace depends on the seed only), so the gap is paired. The schemes' costs on those
+seeds are computed once per run (and cached on disk, keyed by env kwargs, seeds and steps).
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import json
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.vec_env import VecEnv, VecNormalize
+
+from agents.factory import TrainedAgent, atomic_write_text, save_agent
+
+__all__ = [
+    "EVAL_FIELDS",
+    "REFERENCE",
+    "HeldOutEval",
+    "evaluate_policy_cost",
+    "plot_learning_curve",
+    "save_checkpoint",
+    "scheme_costs",
+]
+
+REFERENCE = "JointOptimal"
+"""The scheme the gap is measured against."""
+EVAL_FIELDS = (
+    "timesteps",
+    "wall_s",
+    "summed_excess_cost",
+    "reference_cost",
+    "gap",
+    "unstable_fraction",
+    "mean_reward",
+)
+
+
+@dataclass(frozen=True)
+class CostSummary:
+    """Mean over the seeds of the per-episode summed excess cost (and per seed)."""
+
+    cost: float
+    per_seed: tuple[float, ...]
+    unstable_fraction: float
+    mean_reward: float
+
+
+def evaluate_policy_cost(
+    make_policy: Callable[[Any], Any],
+    env_kwargs: dict[str, Any],
+    seeds: Sequence[int],
+    n_steps: int | None,
+) -> CostSummary:
+    """Run ``make_policy`` deterministically on each seed (:func:`run_episode`)."""
+    from evaluation.rollout import run_episode
+
+    results = [run_episode(make_policy, env_kwargs, int(s), n_steps=n_steps) for s in seeds]
+    per_seed = tuple(r.summed_excess_cost for r in results)
+    return CostSummary(
+        cost=float(np.mean(per_seed)),
+        per_seed=per_seed,
+        unstable_fraction=float(np.mean([r.unstable_fraction for r in results])),
+        mean_reward=float(np.mean([r.reward.mean() for r in results])),
+    )
+
+
+def scheme_costs(
+    names: Sequence[str],
+    env_kwargs: dict[str, Any],
+    seeds: Sequence[int],
+    n_steps: int | None,
+    cache_dir: str | Path | None = None,
+) -> dict[str, float]:
+    """Each scheme's mean summed excess cost on ``seeds`` (built with its ``env_options``
+    on top of ``env_kwargs``: same seeds, same channel traces). Cached in ``cache_dir``."""
+    from baselines.schemes import SCHEMES
+
+    out: dict[str, float] = {}
+    for name in names:
+        cls = SCHEMES[name]
+        kwargs = {**env_kwargs, **cls.env_options}
+        key = json.dumps(
+            {"scheme": name, "env": kwargs, "seeds": list(seeds), "steps": n_steps},
+            sort_keys=True,
+            default=str,
+        )
+        path = None
+        if cache_dir is not None:
+            digest = hashlib.sha256(key.encode()).hexdigest()[:20]
+            path = Path(cache_dir) / f"{name}-{digest}.json"
+            if path.exists():
+                out[name] = float(json.loads(path.read_text())["cost"])
+                continue
+        cost = evaluate_policy_cost(cls, kwargs, seeds, n_steps).cost
+        out[name] = cost
+        if path is not None:
+            atomic_write_text(path, json.dumps({"key": key, "cost": cost}))
+    return out
+
+
+def _atomic_dir(target: Path, fill: Callable[[Path], None]) -> Path:
+    """Fill a temporary sibling folder, then rename it to ``target`` (atomic on POSIX);
+    an existing ``target`` is replaced (moved aside first, then removed)."""
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp"))
+    try:
+        fill(tmp)
+        if target.exists():
+            old = target.with_name(f".{target.name}.old")
+            shutil.rmtree(old, ignore_errors=True)
+            os.replace(target, old)
+            os.replace(tmp, target)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, target)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return target
+
+
+def save_checkpoint(
+    folder: str | Path,
+    model: Any,
+    config: dict[str, Any],
+    venv: VecEnv,
+    *,
+    extra_files: dict[str, str] | None = None,
+    replay_buffer: bool = False,
+) -> Path:
+    """A complete checkpoint (model, VecNormalize statistics, config, ``extra_files``
+    texts, optionally the replay buffer), published at once by a folder rename."""
+
+    def fill(tmp: Path) -> None:
+        save_agent(tmp, model, config, venv)
+        for name, text in (extra_files or {}).items():
+            (tmp / name).write_text(text)
+        if replay_buffer and hasattr(model, "save_replay_buffer"):
+            model.save_replay_buffer(tmp / "replay_buffer.pkl")
+
+    return _atomic_dir(Path(folder), fill)
+
+
+def _csv_text(rows: Sequence[dict[str, Any]]) -> str:
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=EVAL_FIELDS, extrasaction="ignore")
+    writer.writeheader()
+    writer.writerows(rows)
+    return buf.getvalue()
+
+
+def read_eval_csv(path: str | Path) -> list[dict[str, float]]:
+    with open(path, newline="") as fh:
+        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(fh)]
+
+
+def plot_learning_curve(
+    rows: Sequence[dict[str, Any]],
+    baselines: dict[str, float],
+    path: str | Path,
+    *,
+    title: str = "",
+    target_gap: float | None = 0.03,
+) -> None:
+    """Gap to the reference vs timesteps (symlog %), the schemes' gaps as horizontal lines."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(7.0, 4.2), dpi=100)
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
+    ref = baselines.get(REFERENCE)
+    if rows:
+        x = [r["timesteps"] for r in rows]
+        y = [100.0 * r["gap"] for r in rows]
+        ax.plot(x, y, "o-", color="black", ms=3, lw=1.5, label="agent (deterministic)")
+    colors = iter(["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown"])
+    if ref:
+        for name, cost in baselines.items():
+            if name == REFERENCE:
+                continue
+            ax.axhline(
+                100.0 * (cost - ref) / ref,
+                ls="--",
+                lw=1.2,
+                color=next(colors),
+                label=f"{name} ({cost:.3g})",
+            )
+        ax.axhline(0.0, color="gray", lw=0.8, label=f"{REFERENCE} ({ref:.3g})")
+    if target_gap is not None:
+        ax.axhline(100.0 * target_gap, color="tab:red", ls=":", lw=1.0, label="3% bar")
+    ax.set_yscale("symlog", linthresh=1.0)
+    lowest = min([100.0 * r["gap"] for r in rows], default=0.0)
+    ax.set_ylim(bottom=min(-1.0, 1.5 * lowest))
+    ax.set_xlabel("timesteps")
+    ax.set_ylabel(f"excess-cost gap to {REFERENCE} (%)")
+    ax.set_title(title, fontsize=9)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7, loc="upper right")
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    data = buf.getvalue()
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(fd, "wb") as fh:
+        fh.write(data)
+    os.chmod(tmp, 0o644)
+    os.replace(tmp, path)
+
+
+class HeldOutEval(BaseCallback):
+    """Every ``eval_freq`` timesteps: deterministic episodes on ``seeds``, the gap to the
+    reference (``(cost - ref) / ref``), TensorBoard scalars (``eval/*``), ``evals.csv``,
+    ``learning_curve.png`` and the best agent so far in ``run_dir/best``. Every
+    ``checkpoint_freq`` timesteps: an atomic checkpoint in ``run_dir/checkpoints/``."""
+
+    def __init__(
+        self,
+        *,
+        run_dir: Path,
+        env_kwargs: dict[str, Any],
+        seeds: Sequence[int],
+        n_steps: int | None,
+        baselines: dict[str, float],
+        config: Callable[[], dict[str, Any]],
+        eval_freq: int,
+        checkpoint_freq: int,
+        keep_checkpoints: int = 2,
+        history: Sequence[dict[str, float]] = (),
+        save_replay_buffer: bool = False,
+        verbose: int = 0,
+    ) -> None:
+        super().__init__(verbose)
+        self.run_dir = Path(run_dir)
+        self.env_kwargs = dict(env_kwargs)
+        self.seeds = tuple(int(s) for s in seeds)
+        self.n_steps = n_steps
+        self.baselines = dict(baselines)
+        self.reference = float(baselines[REFERENCE])
+        self.config = config
+        self.eval_freq = int(eval_freq)
+        self.checkpoint_freq = int(checkpoint_freq)
+        self.keep_checkpoints = int(keep_checkpoints)
+        self.rows: list[dict[str, float]] = list(history)
+        self.save_replay_buffer = save_replay_buffer
+        self.best_cost = min((r["summed_excess_cost"] for r in self.rows), default=np.inf)
+        self.t0 = time.perf_counter()
+        self.wall_offset = float(self.rows[-1]["wall_s"]) if self.rows else 0.0
+        self._next_eval = 0
+        self._next_ckpt = 0
+
+    # -- SB3 hooks ---------------------------------------------------------------------
+    def _on_training_start(self) -> None:
+        n = self.num_timesteps
+        self._next_eval = n if not self.rows or self.rows[-1]["timesteps"] < n else n + 1
+        self._next_ckpt = n + self.checkpoint_freq
+        if self.eval_freq > 0 and self._next_eval == n:
+            self.evaluate()
+
+    def _on_step(self) -> bool:
+        n = self.num_timesteps
+        if self.eval_freq > 0 and n >= self._next_eval:
+            self.evaluate()
+        if self.checkpoint_freq > 0 and n >= self._next_ckpt:
+            self.checkpoint()
+            self._next_ckpt = (n // self.checkpoint_freq + 1) * self.checkpoint_freq
+        return True
+
+    # -- work --------------------------------------------------------------------------
+    @property
+    def wall_s(self) -> float:
+        return self.wall_offset + time.perf_counter() - self.t0
+
+    def agent(self) -> TrainedAgent:
+        return current_agent(self.model, self.training_env, self.config())
+
+    def evaluate(self) -> dict[str, float]:
+        agent = self.agent()
+        summary = evaluate_policy_cost(lambda env: agent, self.env_kwargs, self.seeds, self.n_steps)
+        gap = (summary.cost - self.reference) / self.reference
+        row = {
+            "timesteps": float(self.num_timesteps),
+            "wall_s": round(self.wall_s, 2),
+            "summed_excess_cost": summary.cost,
+            "reference_cost": self.reference,
+            "gap": gap,
+            "unstable_fraction": summary.unstable_fraction,
+            "mean_reward": summary.mean_reward,
+        }
+        self.rows.append(row)
+        self._next_eval = (self.num_timesteps // self.eval_freq + 1) * self.eval_freq
+        self.logger.record("eval/summed_excess_cost", summary.cost)
+        self.logger.record("eval/gap_to_joint_optimal", gap)
+        self.logger.record("eval/unstable_fraction", summary.unstable_fraction)
+        self.logger.record("eval/mean_reward", summary.mean_reward)
+        self.logger.dump(self.num_timesteps)
+        self.write_history()
+        if summary.cost < self.best_cost:
+            self.best_cost = summary.cost
+            save_agent(self.run_dir / "best", self.model, self.config(), self.training_env)
+        if self.verbose:
+            print(
+                f"[eval] t={self.num_timesteps} cost={summary.cost:.4f} "
+                f"gap={100 * gap:+.2f}% ({self.wall_s:.0f}s)",
+                flush=True,
+            )
+        return row
+
+    def write_history(self) -> None:
+        atomic_write_text(self.run_dir / "evals.csv", _csv_text(self.rows))
+        plot_learning_curve(
+            self.rows,
+            self.baselines,
+            self.run_dir / "learning_curve.png",
+            title=str(self.config().get("run_name", "")),
+        )
+
+    def checkpoint(self) -> Path:
+        name = f"ckpt_{self.num_timesteps:010d}"
+        folder = save_checkpoint(
+            self.run_dir / "checkpoints" / name,
+            self.model,
+            self.config(),
+            self.training_env,
+            extra_files={"evals.csv": _csv_text(self.rows)},
+            replay_buffer=self.save_replay_buffer,
+        )
+        old = sorted((self.run_dir / "checkpoints").glob("ckpt_*"))
+        for stale in old[: max(0, len(old) - self.keep_checkpoints)]:
+            shutil.rmtree(stale, ignore_errors=True)
+        return folder
+
+
+def current_agent(model: Any, venv: VecEnv, config: dict[str, Any]) -> TrainedAgent:
+    """The model as a :class:`TrainedAgent` with a snapshot of the current normalization."""
+    import copy
+
+    norm = venv if isinstance(venv, VecNormalize) else None
+    return TrainedAgent(
+        model=model,
+        config=config,
+        obs_rms=copy.deepcopy(norm.obs_rms) if norm is not None and norm.norm_obs else None,
+        clip_obs=float(norm.clip_obs) if norm is not None else 10.0,
+        epsilon=float(norm.epsilon) if norm is not None else 1e-8,
+        name=str(config.get("run_name", "agent")),
+    )
