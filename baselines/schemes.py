@@ -229,12 +229,13 @@ class JointOptimal(Scheme):
     _params_key: tuple[int, ...] | None = None
     _params: dict[str, np.ndarray] | None = None
 
-    def allocate(self, state: CellState) -> dict[str, np.ndarray]:
+    def problem(self, state: CellState) -> JointProblem:
+        """The joint problem of the cells' current state (what :meth:`allocate` solves)."""
         # Per-loop constants change only with the scenario: cache them (K can be 1000s).
         key = tuple(id(lp) for lp in state.loops)
         if key != self._params_key:
             self._params_key, self._params = key, loop_parameter_arrays(state.loops)
-        prob = JointProblem.from_loops(
+        return JointProblem.from_loops(
             state.loops,
             bandwidth_hz=state.bandwidth_hz,
             gain_ul=state.gain_ul,
@@ -247,7 +248,9 @@ class JointOptimal(Scheme):
             entropy_state=state.entropy_state if state.cost_mode == "dynamic" else None,
             params=self._params,
         )
-        sol = solve_joint(prob)
+
+    def allocate(self, state: CellState) -> dict[str, np.ndarray]:
+        sol = solve_joint(self.problem(state))
         self.last_solution = sol
         out = {
             "bandwidth_ul_hz": np.atleast_2d(sol.bandwidth_ul_hz),

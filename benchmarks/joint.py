@@ -33,18 +33,7 @@ ENV_ID = "sc3env/MultiLoop-v0"
 
 
 def _problem(env: gym.Env) -> JointProblem:
-    st = read_cell_state(env)
-    return JointProblem.from_loops(
-        st.loops,
-        bandwidth_hz=st.bandwidth_hz,
-        gain_ul=st.gain_ul,
-        gain_dl=st.gain_dl,
-        cpu_hz=st.cpu_hz,
-        cpu_shared=st.cpu_shared,
-        cost_mode=st.cost_mode,
-        penalty=st.penalty,
-        entropy_state=st.entropy_state,
-    )
+    return JointOptimal(env).problem(read_cell_state(env))
 
 
 def decision_times(k: int, cycles: int) -> float:
