@@ -50,6 +50,8 @@ from typing import Any
 
 import yaml
 
+from sc3env.provenance import package_versions
+
 ENV_SHORT = "MultiLoop-v0"
 
 
@@ -217,18 +219,6 @@ def validate(args: Args) -> None:
 
 
 # -- the run -------------------------------------------------------------------------------
-def package_versions() -> dict[str, str]:
-    from importlib import metadata
-
-    out = {"python": platform.python_version()}
-    for name in ("sc3env", "numpy", "scipy", "torch", "stable-baselines3", "gymnasium"):
-        try:
-            out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            out[name] = "absent"
-    return out
-
-
 def git_commit() -> str:
     import subprocess
 

@@ -33,18 +33,16 @@ import argparse
 import csv
 import json
 import math
-import platform
-import subprocess
 import sys
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
-from importlib import metadata
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from evaluation.plotting import pyplot
 from sc3env.control import Plant, dynamic_cost, dynamic_entropy_step, lqr_cost_bound
 from sc3env.plant_sim import (
     AUTO_ENTROPY_MIN_DIM,
@@ -56,6 +54,7 @@ from sc3env.plant_sim import (
     resolve_code,
     scalar_plant,
 )
+from sc3env.provenance import git_commit, package_versions
 
 __all__ = ["Args", "PlantCase", "main", "parse_args", "run"]
 
@@ -497,25 +496,6 @@ def _write_csv(path: Path, rows: Sequence[dict[str, Any]]) -> None:
             w.writerow([_fmt(v) for v in row.values()])
 
 
-def _plt() -> Any:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    plt.rcParams.update(
-        {
-            "font.size": 9.5,
-            "axes.labelsize": 9.5,
-            "legend.fontsize": 8,
-            "axes.grid": True,
-            "grid.alpha": 0.3,
-            "savefig.dpi": 150,
-        }
-    )
-    return plt
-
-
 _STYLE = {
     "ecsq": {"color": "tab:blue", "marker": "o", "label": "ECSQ (entropy-coded, centroid)"},
     "ecdq": {"color": "tab:green", "marker": "s", "label": "ECDQ (dithered, entropy-coded)"},
@@ -529,7 +509,7 @@ def _finite(x: Sequence[float]) -> np.ndarray:
 
 
 def plot_sweep(cases: list[PlantCase], rows: list[dict[str, Any]], out: Path) -> None:
-    plt = _plt()
+    plt = pyplot(font_size=9.5, legend_size=8.0)
     fig, axes = plt.subplots(2, 2, figsize=(10.5, 7.5))
     for ax, case in zip(axes.ravel(), cases, strict=True):
         p = case.plant
@@ -608,7 +588,7 @@ def plot_stability(
     family: list[dict[str, Any]],
     out: Path,
 ) -> None:
-    plt = _plt()
+    plt = pyplot(font_size=9.5, legend_size=8.0)
     fig, axes = plt.subplots(1, len(cases), figsize=(13, 3.6), sharey=False)
     for ax, case in zip(axes, cases, strict=True):
         for code in CODES:
@@ -654,7 +634,7 @@ def plot_stability(
 
 
 def plot_dynamic(dyn: dict[str, dict[str, Any]], out: Path) -> None:
-    plt = _plt()
+    plt = pyplot(font_size=9.5, legend_size=8.0)
     keys = list(dyn)
     fig, axes = plt.subplots(2, len(keys), figsize=(6.5 * len(keys), 6.2), squeeze=False)
     for j, key in enumerate(keys):
@@ -692,26 +672,6 @@ def plot_dynamic(dyn: dict[str, dict[str, Any]], out: Path) -> None:
     fig.tight_layout()
     fig.savefig(out / "dynamic_vs_simulated.png")
     plt.close(fig)
-
-
-def _versions() -> dict[str, str]:
-    out = {"python": platform.python_version()}
-    for name in ("sc3env", "numpy", "scipy", "matplotlib", "tqdm", "gymnasium"):
-        try:
-            out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            out[name] = "not installed"
-    try:
-        out["git_commit"] = subprocess.run(
-            ["git", "rev-parse", "HEAD"],
-            capture_output=True,
-            text=True,
-            check=True,
-            cwd=Path(__file__).resolve().parent,
-        ).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        out["git_commit"] = "unknown"
-    return out
 
 
 def _g(x: float, digits: int = 3) -> str:
@@ -1021,7 +981,7 @@ def run(args: Args) -> dict[str, Any]:
             "zoom": ZOOM,
         },
         "speed": spd,
-        "versions": _versions(),
+        "versions": {**package_versions(), "git_commit": git_commit()},
     }
     (args.out / "config.json").write_text(json.dumps(config, indent=2, default=float) + "\n")
     return {"sweep": rows, "thresholds": thresholds, "family": family, "dynamic": dyn, "speed": spd}

@@ -44,11 +44,12 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from importlib import metadata
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+
+from sc3env.provenance import package_versions
 
 __all__ = [
     "COLUMNS",
@@ -563,26 +564,6 @@ def _run_ray(jobs: Sequence[Job], args: Args, bar: Any) -> list[JobResult]:
 # --------------------------------------------------------------------------------------------
 # Provenance
 # --------------------------------------------------------------------------------------------
-def package_versions() -> dict[str, str]:
-    out = {"python": platform.python_version()}
-    for name in (
-        "sc3env",
-        "numpy",
-        "scipy",
-        "gymnasium",
-        "stable-baselines3",
-        "torch",
-        "matplotlib",
-        "tqdm",
-        "ray",
-    ):
-        try:
-            out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            out[name] = "not installed"
-    return out
-
-
 def _git_state() -> dict[str, Any]:
     root = Path(__file__).resolve().parents[1]
     try:

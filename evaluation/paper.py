@@ -22,11 +22,9 @@ import argparse
 import csv
 import json
 import math
-import platform
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
-from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -37,8 +35,10 @@ from baselines.optimal import loop_snr_coefficients, optimal_allocation_sweep
 from baselines.p3 import solve_p3
 from baselines.static5g import static_5g_batch
 from baselines.sumrate import sum_rate_sweep
+from evaluation.plotting import pyplot as _plt
 from sc3env.config import LoopConfig
 from sc3env.cycle import Allocation
+from sc3env.provenance import package_versions as _package_versions
 
 __all__ = ["Args", "level_task_bits", "main", "parse_args", "run"]
 
@@ -264,35 +264,6 @@ def _fmt(v: Any) -> Any:
     if isinstance(v, float | np.floating):
         return repr(float(v))
     return v
-
-
-def _plt() -> Any:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    plt.rcParams.update(
-        {
-            "font.size": 10,
-            "axes.labelsize": 10,
-            "legend.fontsize": 8.5,
-            "axes.grid": True,
-            "grid.alpha": 0.3,
-            "savefig.dpi": 150,
-        }
-    )
-    return plt
-
-
-def _package_versions() -> dict[str, str]:
-    out = {"python": platform.python_version()}
-    for name in ("sc3env", "numpy", "scipy", "cvxpy", "clarabel", "matplotlib", "tqdm"):
-        try:
-            out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            out[name] = "not installed"
-    return out
 
 
 # --------------------------------------------------------------------------------------------

@@ -18,6 +18,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from scipy import stats
 
+from evaluation.plotting import pyplot as _plt
+
 if TYPE_CHECKING:
     from evaluation.compare import Args, JobResult, Outcome
 
@@ -321,25 +323,6 @@ def _sweep_table(st: Sequence[PolicyStats], args: Args) -> list[str]:
 # --------------------------------------------------------------------------------------------
 # Plots
 # --------------------------------------------------------------------------------------------
-def _plt() -> Any:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    plt.rcParams.update(
-        {
-            "font.size": 10,
-            "axes.labelsize": 10,
-            "legend.fontsize": 8.5,
-            "axes.grid": True,
-            "grid.alpha": 0.3,
-            "savefig.dpi": 150,
-        }
-    )
-    return plt
-
-
 def _png_metadata(outcome: Outcome) -> dict[str, str]:
     cfg = outcome.config
     return {
