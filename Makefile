@@ -1,5 +1,6 @@
 # sc3env: two commands do everything (see README.md).
-#   make run   reproduce the paper's figures (and, as they land, the multi-loop comparison)
+#   make run   reproduce the paper's figures, then compare every scheme and the shipped agent
+#              on held-out seeds (3000000.., disjoint from the agent's training/eval seeds)
 #   make test  lint + the test suite
 PYTHON ?= python3.11
 VENV   := .venv
@@ -20,7 +21,7 @@ $(VENV)/.installed: pyproject.toml constraints.txt
 run: $(VENV)/.installed
 	$(PY) evaluate.py paper --out $(OUT)/paper
 	@echo "Paper reproduction written to $(OUT)/paper (summary.md, fig*.png, fig*.csv)"
-	$(PY) evaluate.py compare --scenario default --n-seeds 10 --sweep bandwidth_hz=100e3,200e3,400e3 \
+	$(PY) evaluate.py compare --scenario default --n-seeds 10 --seed0 3000000 --sweep bandwidth_hz=100e3,200e3,400e3 \
 		--agents $(wildcard agents/trained/*/model.zip) --out $(OUT)/compare
 	@echo "Scheme/agent comparison written to $(OUT)/compare: report $(OUT)/compare/summary.md"
 
