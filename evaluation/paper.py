@@ -446,7 +446,10 @@ def fig4(loop: LoopConfig, args: Args, level_set: LevelSet) -> dict[str, Any]:
     excess = np.where(stable, cost - loop.lqr_floor, np.nan)
     log_excess = np.log10(excess)
     levels = np.arange(-6.0, 2.01, 0.5)
-    cs = ax.contourf(kb, gf, np.clip(log_excess, -5.999, 1.999), levels=levels, cmap="viridis_r")
+    # Unstable cells take the top colour (then hatched over): NaN there would leave an
+    # unfilled band along the stability edge, since contourf skips cells touching a NaN.
+    filled = np.clip(np.where(stable, log_excess, np.inf), -5.999, 1.999)
+    cs = ax.contourf(kb, gf, filled, levels=levels, cmap="viridis_r")
     cbar = fig.colorbar(cs, ax=ax)
     cbar.set_label(r"$\log_{10}(l^* - \mathrm{tr}(\Sigma_v S))$")
     line_levels = [1.01, 1.05, 1.1, 1.5, 2.0, 5.0]
@@ -456,7 +459,7 @@ def fig4(loop: LoopConfig, args: Args, level_set: LevelSet) -> dict[str, Any]:
     ax.plot(b_line / 1e3, f_line / 1e9, "k--", lw=0.9, label=f"l* = {LEVEL} (root-finding)")
     ax.plot([], [], color="red", lw=2.2, label=f"l* = {LEVEL} contour")
     unstable = np.where(stable, np.nan, 1.0)
-    ax.contourf(kb, gf, unstable, levels=[0.5, 1.5], colors="0.6", hatches=["//"], alpha=0.6)
+    ax.contourf(kb, gf, unstable, levels=[0.5, 1.5], colors="0.6", hatches=["//"], alpha=0.9)
     ax.plot([], [], color="0.6", lw=6, label="unstable (l* = inf)")
     ax.set_xscale("log")
     ax.set_yscale("log")
