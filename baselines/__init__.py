@@ -1,6 +1,8 @@
-"""Allocators for SC³ loops: the paper's optimum (Algorithm 1), its (P3) solvers and the
-paper's two comparison schemes."""
+"""Allocators for SC³ loops: the paper's optimum (Algorithm 1), its (P3) solvers, the
+paper's two comparison schemes, the exact joint multi-loop optimum, and every scheme as a
+policy for the env."""
 
+from baselines.joint import JointProblem, JointSolution, solve_joint
 from baselines.optimal import (
     loop_snr_coefficients,
     optimal_allocation,
@@ -9,6 +11,17 @@ from baselines.optimal import (
 )
 from baselines.p3 import P3Solution, p3_objective, solve_p3
 from baselines.p3_cvxpy import P3CvxpyProblem, solve_p3_cvxpy
+from baselines.schemes import (
+    SCHEMES,
+    EqualShare,
+    JointOptimal,
+    PerLoopOptimal,
+    RandomScheme,
+    Scheme,
+    Static5G,
+    SumRate,
+    make_scheme,
+)
 from baselines.static5g import static_5g_allocation, static_5g_batch
 from baselines.sumrate import (
     SumRateSolution,
@@ -19,14 +32,26 @@ from baselines.sumrate import (
 )
 
 __all__ = [
+    "SCHEMES",
+    "EqualShare",
+    "JointOptimal",
+    "JointProblem",
+    "JointSolution",
     "P3CvxpyProblem",
     "P3Solution",
+    "PerLoopOptimal",
+    "RandomScheme",
+    "Scheme",
+    "Static5G",
+    "SumRate",
     "SumRateSolution",
     "loop_snr_coefficients",
+    "make_scheme",
     "optimal_allocation",
     "optimal_allocation_batch",
     "optimal_allocation_sweep",
     "p3_objective",
+    "solve_joint",
     "solve_p3",
     "solve_p3_cvxpy",
     "static_5g_allocation",
