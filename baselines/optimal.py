@@ -29,8 +29,13 @@ import numpy as np
 from baselines.p3 import P3Solution, solve_p3
 from sc3env.config import LoopConfig
 from sc3env.control import excess_cost
-from sc3env.cycle import Allocation, cycle_bits, evaluate_allocation, optimal_times
-from sc3env.link import rate_bps, snr_coefficient_hz
+from sc3env.cycle import (
+    Allocation,
+    cycle_bits,
+    optimal_allocation_for_bandwidth,
+    optimal_times,
+)
+from sc3env.link import rate_bps
 
 __all__ = [
     "loop_snr_coefficients",
@@ -47,18 +52,9 @@ def loop_snr_coefficients(
     gain_ul: np.ndarray | float | None = None,
     gain_dl: np.ndarray | float | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """``(c_u, c_d) = (P_u g_u / N0, P_d g_d / N0)`` in hertz at full power.
-
-    The gains default to the loop's path-loss gains; pass linear power gains to use another
-    channel (for example a faded one). Arrays broadcast.
-    """
-    g_u = loop.gain_ul if gain_ul is None else _positive_array("gain_ul", gain_ul)
-    g_d = loop.gain_dl if gain_dl is None else _positive_array("gain_dl", gain_dl)
-    n0 = loop.noise_w_per_hz
-    return (
-        snr_coefficient_hz(loop.power_ul_w, g_u, n0),
-        snr_coefficient_hz(loop.power_dl_w, g_d, n0),
-    )
+    """``(c_u, c_d) = (P_u g_u / N0, P_d g_d / N0)`` in hertz at full power: the model's
+    :meth:`sc3env.LoopConfig.snr_coefficients_hz` (gains default to the path-loss ones)."""
+    return loop.snr_coefficients_hz(gain_ul, gain_dl)
 
 
 def _positive_array(name: str, value: np.ndarray | float) -> np.ndarray:
@@ -107,22 +103,11 @@ def optimal_allocation(
     f = loop.cpu_hz if cpu_hz is None else _positive_array("cpu_hz", cpu_hz)
     c_u, c_d = loop_snr_coefficients(loop, gain_ul, gain_dl)
     sol = _solve_p3(method, c_u, c_d, loop.rho, loop.bandwidth_hz)
-    b_u, b_d = sol.bandwidth_ul_hz, sol.bandwidth_dl_hz
-    t_u, t_c, t_d, _ = optimal_times(
-        rate_bps(b_u, c_u),
-        rate_bps(b_d, c_d),
-        f,
-        loop.rho,
-        loop.alpha_cycles_per_bit,
-        loop.cycle_s,
-    )
-    return evaluate_allocation(
+    # Steps 4-6: closed-form times, D*, stability and l* for these bandwidths (the model).
+    return optimal_allocation_for_bandwidth(
         loop,
-        bandwidth_ul_hz=b_u,
-        bandwidth_dl_hz=b_d,
-        time_ul_s=t_u,
-        time_comp_s=t_c,
-        time_dl_s=t_d,
+        sol.bandwidth_ul_hz,
+        sol.bandwidth_dl_hz,
         cpu_hz=f,
         gain_ul=gain_ul,
         gain_dl=gain_dl,

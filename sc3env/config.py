@@ -181,6 +181,31 @@ class LoopConfig:
         """``c_d = P_d g_d / N0`` (Hz)."""
         return float(snr_coefficient_hz(self.power_dl_w, self.gain_dl, self.noise_w_per_hz))
 
+    def snr_coefficients_hz(
+        self,
+        gain_ul: np.ndarray | float | None = None,
+        gain_dl: np.ndarray | float | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``(c_u, c_d) = (P_u g_u / N0, P_d g_d / N0)`` (Hz) at full power, for given linear
+        power gains (default: the path-loss gains). Arrays broadcast; gains must be > 0."""
+        gains = []
+        for name, g, default in (
+            ("gain_ul", gain_ul, self.gain_ul),
+            ("gain_dl", gain_dl, self.gain_dl),
+        ):
+            if g is None:
+                gains.append(np.asarray(default))
+                continue
+            g = np.asarray(g, dtype=float)
+            if not (np.all(np.isfinite(g)) and np.all(g > 0)):
+                raise ValueError(f"{name} must be finite and > 0")
+            gains.append(g)
+        n0 = self.noise_w_per_hz
+        return (
+            snr_coefficient_hz(self.power_ul_w, gains[0], n0),
+            snr_coefficient_hz(self.power_dl_w, gains[1], n0),
+        )
+
     @property
     def noise_entropy_power(self) -> float:
         """``N(v)`` as implied by ``lqr_scale`` when no plant is attached (taking

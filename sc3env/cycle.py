@@ -206,9 +206,7 @@ def evaluate_allocation(
     ):
         if not np.all(np.isfinite(val)):
             raise ValueError(f"{name} must be finite")
-    n0 = loop.noise_w_per_hz
-    c_u = loop.power_ul_w * (loop.gain_ul if gain_ul is None else np.asarray(gain_ul)) / n0
-    c_d = loop.power_dl_w * (loop.gain_dl if gain_dl is None else np.asarray(gain_dl)) / n0
+    c_u, c_d = loop.snr_coefficients_hz(gain_ul, gain_dl)
     violations = _check_constraints(loop, b_u, b_d, t_u, t_c, t_d, f)
     bits_ul, bits_dl, d = cycle_bits(
         np.maximum(b_u, 0.0),
@@ -252,9 +250,7 @@ def optimal_allocation_for_bandwidth(
 ) -> Allocation:
     """Given bandwidths, the optimal times (closed form, eqs. (16)-(17)) and what they achieve."""
     f = loop.cpu_hz if cpu_hz is None else cpu_hz
-    n0 = loop.noise_w_per_hz
-    c_u = loop.power_ul_w * (loop.gain_ul if gain_ul is None else np.asarray(gain_ul)) / n0
-    c_d = loop.power_dl_w * (loop.gain_dl if gain_dl is None else np.asarray(gain_dl)) / n0
+    c_u, c_d = loop.snr_coefficients_hz(gain_ul, gain_dl)
     t_u, t_c, t_d, _ = optimal_times(
         rate_bps(bandwidth_ul_hz, c_u),
         rate_bps(bandwidth_dl_hz, c_d),

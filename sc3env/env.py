@@ -787,16 +787,7 @@ class MultiLoopEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def action_to_allocation(self, action: np.ndarray) -> dict[str, np.ndarray]:
         """:func:`sc3env.action.action_to_allocation` with this env's configuration."""
-        c = self._core.consts
-        return action_to_allocation(
-            action,
-            n_loops=self._core.k,
-            bandwidth_hz=c.bandwidth_hz,
-            cpu_hz=c.cpu_pool_hz if self._core.cpu_shared else c.cpu_hz,
-            cpu_shared=self._core.cpu_shared,
-            time_control=self.scenario.time_control,
-            cycle_s=c.cycle_s,
-        )
+        return _action_to_allocation(self._core, action)
 
     def allocation_to_action(
         self,
@@ -867,6 +858,20 @@ def _core_for_options(
             f"(n_loops, loops, {', '.join(_SPACE_FIELDS)}, cost_mode): got {sorted(options)}"
         )
     return new
+
+
+def _action_to_allocation(core: _Core, action: np.ndarray) -> dict[str, np.ndarray]:
+    """:func:`sc3env.action.action_to_allocation` with the configuration of ``core``."""
+    c = core.consts
+    return action_to_allocation(
+        action,
+        n_loops=core.k,
+        bandwidth_hz=c.bandwidth_hz,
+        cpu_hz=c.cpu_pool_hz if core.cpu_shared else c.cpu_hz,
+        cpu_shared=core.cpu_shared,
+        time_control=core.scenario.time_control,
+        cycle_s=c.cycle_s,
+    )
 
 
 def _allocation_to_action(

@@ -22,9 +22,9 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from sc3env.action import action_to_allocation
 from sc3env.config import LoopConfig
 from sc3env.env import (
+    _action_to_allocation,
     _allocation_to_action,
     _check_action,
     _Core,
@@ -117,16 +117,7 @@ class MultiLoopVectorEnv(VectorEnv):
         return None if entropy is None else entropy.copy()
 
     def action_to_allocation(self, action: np.ndarray) -> dict[str, np.ndarray]:
-        c = self._core.consts
-        return action_to_allocation(
-            action,
-            n_loops=self._k,
-            bandwidth_hz=c.bandwidth_hz,
-            cpu_hz=c.cpu_pool_hz if self._core.cpu_shared else c.cpu_hz,
-            cpu_shared=self._core.cpu_shared,
-            time_control=self.scenario.time_control,
-            cycle_s=c.cycle_s,
-        )
+        return _action_to_allocation(self._core, action)
 
     def allocation_to_action(
         self,
