@@ -405,9 +405,319 @@ def _newton(
     return x, nu, it
 
 
+class _BandwidthModel:
+    """:func:`_evaluate` for per-loop CPU (p = 2) over separate UL/DL arrays ``(N, K)``,
+    the same formulas with the 2x2 Hessian written out and the per-loop constants
+    precomputed (no stacking, no batched linear algebra: the K = 1024 hot path)."""
+
+    def __init__(self, prob: JointProblem) -> None:
+        self.dynamic = prob.cost_mode == "dynamic"
+        self.b = prob.bandwidth_hz[:, None]
+        self.b2 = self.b * self.b
+        self.c_u, self.c_d = prob.c_ul_hz, prob.c_dl_hz
+        self.w_u = _LN2 / prob.rho
+        self.gam = _gamma(prob, None)[0]
+        self.t = prob.cycle_s
+        beta = 2.0 * _LN2 / prob.n_state
+        self.beta = beta
+        self.log2_det_a = prob.log2_det_a
+        self.log_coef = prob.dynamic_log_coef
+        s = prob.lqr_scale
+        self.s, self.sb, self.sb2 = s, s * beta, s * beta * beta
+        # s / expm1(0) is inf (an unstable loop) only where s > 0.
+        self.zero_scale = bool(np.any(s == 0))
+
+    def cost(self, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:func:`_cost_of_d` (call under ``np.errstate(all="ignore")``)."""
+        if self.dynamic:
+            c = np.exp(self.log_coef - self.beta * d)
+            return c, -self.beta * c, self.beta * self.beta * c
+        margin = d - self.log2_det_a
+        r = 1.0 / np.expm1(self.beta * np.maximum(margin, 0.0))  # inf at or past the edge
+        c = self.s * r
+        if self.zero_scale:
+            c = np.where(margin > 0, c, np.inf)
+        r1 = 1.0 + r
+        c1 = -self.sb * r1 * r
+        return c, c1, self.sb2 * r1 * (r1 + r) * r
+
+    def evaluate(self, xu: np.ndarray, xd: np.ndarray, derivatives: bool):
+        """``(c, d)`` or ``(c, d, g_u, g_d, h_uu, h_ud, h_dd)`` at ``x = (xu, xd)``."""
+        b = self.b
+        bu, bd = xu * b, xd * b
+        c_u, c_d = self.c_u, self.c_d
+        lg_u, lg_d = np.log1p(c_u / bu), np.log1p(c_d / bd)
+        inv_u = 1.0 / (bu * lg_u)  # 1 / (R_u ln 2)
+        inv_d = 1.0 / (bd * lg_d)
+        u = self.w_u * inv_u
+        v = _LN2 * inv_d
+        g_tot = u + v
+        g_tot += self.gam
+        t = self.t
+        d = t / g_tot
+        c, c1, c2 = self.cost(d)
+        if not derivatives:
+            return c, d
+        q_u, q_d = c_u / (bu + c_u), c_d / (bd + c_d)
+        r1_u, r1_d = lg_u - q_u, lg_d - q_d  # R' ln 2
+        # u' b = -u R'/R b, u'' b^2 = u (2 R'^2 - R R'')/R^2 b^2 (R'' ln 2 = -q^2/B).
+        ui, vi = u * inv_u, v * inv_d
+        gu = -ui * r1_u * b
+        gv = -vi * r1_d * b
+        hu = (2.0 * r1_u * r1_u + lg_u * q_u * q_u) * ui * inv_u * self.b2
+        hv = (2.0 * r1_d * r1_d + lg_d * q_d * q_d) * vi * inv_d * self.b2
+        inv_g = 1.0 / g_tot
+        td = t * inv_g * inv_g  # T / G^2
+        scale = -c1 * td
+        outer = (c2 * td + 2.0 * c1 * inv_g) * td
+        ogu = outer * gu
+        ogv = outer * gv
+        return c, d, scale * gu, scale * gv, ogu * gu + scale * hu, ogu * gv, ogv * gv + scale * hv
+
+
+def _newton_bandwidth(
+    prob: JointProblem, x: np.ndarray, served: np.ndarray, max_iter: int = 100
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """:func:`_newton` for per-loop CPU (one coupling constraint, 2x2 blocks in closed
+    form): the same iteration, step rule, stopping rule and polish."""
+    model = _BandwidthModel(prob)
+    # Masks only where some loop is not served (usually every loop is).
+    masked = not bool(np.all(served))
+
+    def sel(a: np.ndarray, fill: float) -> np.ndarray:
+        return np.where(served, a, fill) if masked else a
+
+    xu = sel(x[..., 0], 0.0)
+    xd = sel(x[..., 1], 0.0)
+    n_cells = x.shape[0]
+    nu = np.zeros(n_cells)
+    nu_new = nu
+    active = np.any(served, axis=1)
+    done = ~active
+    it = 0
+
+    def cell_cost(c_: np.ndarray, xu_: np.ndarray, xd_: np.ndarray):
+        pos = (xu_ > 0) & (xd_ > 0)
+        dom = np.all(~served | pos, axis=1) if masked else np.all(pos, axis=1)
+        return sel(c_, 0.0).sum(axis=1), dom
+
+    ev = model.evaluate(xu, xd, True)
+    while it < max_iter:
+        it += 1
+        c, _, g1, g2, h11, h12, h22 = ev
+        ridge = 1e-12 * (h11 + h22) + 1e-300
+        h11 = h11 + ridge
+        h22 = h22 + ridge
+        # A block that is not finite (an unserved loop, an overflow) is replaced by I.
+        ok_h = np.isfinite(h11 + h12 + h22)
+        if masked:
+            ok_h &= served
+        if not np.all(ok_h):
+            h11 = np.where(ok_h, h11, 1.0)
+            h22 = np.where(ok_h, h22, 1.0)
+            h12 = np.where(ok_h, h12, 0.0)
+        g1 = sel(g1, 0.0)
+        g2 = sel(g2, 0.0)
+        # H^-1 = adj(H) / det(H), with det taken of H / tr(H) (a cost that underflowed
+        # has a Hessian of ~1e-300, whose plain determinant would underflow to 0).
+        inv_tr = 1.0 / (h11 + h22)
+        h11, h12, h22 = h11 * inv_tr, h12 * inv_tr, h22 * inv_tr
+        inv_det = inv_tr / (h11 * h22 - h12 * h12)
+        a1 = (h22 - h12) * inv_det  # H^-1 1
+        a2 = (h11 - h12) * inv_det
+        schur = sel(a1 + a2, 0.0).sum(axis=1)
+        rhs = sel(a1 * g1 + a2 * g2, 0.0).sum(axis=1)
+        nu_new = np.where(active, -rhs / np.where(active, schur, 1.0), 0.0)
+        p1 = g1 + nu_new[:, None]
+        p2 = g2 + nu_new[:, None]
+        s1 = sel((h12 * p2 - h22 * p1) * inv_det, 0.0)
+        s2 = sel((h12 * p1 - h11 * p2) * inv_det, 0.0)
+        decrement = -(g1 * s1 + g2 * s2).sum(axis=1)
+        stuck = ~np.isfinite(decrement)
+        if np.any(stuck):
+            # A start outside the domain (a served set that does not fit): it stays put.
+            s1 = np.where(stuck[:, None], 0.0, s1)
+            s2 = np.where(stuck[:, None], 0.0, s2)
+            decrement = np.where(stuck, 0.0, decrement)
+        f0 = sel(c, 0.0).sum(axis=1)
+        newly = ((decrement <= 2.0 * _NEWTON_TOL * np.abs(f0)) | ~np.isfinite(f0)) & ~done
+        if np.any(newly):
+            xu_p, xd_p = xu + s1, xd + s2
+            f_pol, dom = cell_cost(model.evaluate(xu_p, xd_p, False)[0], xu_p, xd_p)
+            ok_pol = (newly & dom & (f_pol <= f0 + 1e-14 * np.abs(f0)))[:, None]
+            xu = np.where(ok_pol, xu_p, xu)
+            xd = np.where(ok_pol, xd_p, xd)
+            nu = np.where(newly, nu_new, nu)
+            done |= newly
+        if np.all(done):
+            break
+        # The full step is evaluated with derivatives: when it is accepted (nearly always)
+        # that evaluation is the next iteration's.
+        t = np.where(done, 0.0, 1.0)
+        near = decrement <= 1e-10 * np.abs(f0)
+        xu_t, xd_t = xu + t[:, None] * s1, xd + t[:, None] * s2
+        ev_t = model.evaluate(xu_t, xd_t, True)
+        c_t = ev_t[0]
+        for _ in range(60):
+            f_try, dom = cell_cost(c_t, xu_t, xd_t)
+            armijo = f_try <= f0 - _ARMIJO * t * decrement
+            rounding = near & (f_try <= f0 + 1e-13 * np.abs(f0))
+            ok = (dom & np.isfinite(f_try) & (armijo | rounding)) | (t == 0)
+            if np.all(ok):
+                break
+            t = np.where(ok, t, 0.5 * t)
+            xu_t, xd_t = xu + t[:, None] * s1, xd + t[:, None] * s2
+            c_t = model.evaluate(xu_t, xd_t, False)[0]
+            ev_t = None
+        stalled = ~ok | (t == 0)
+        nu = np.where(stalled & ~done, nu_new, nu)
+        done |= stalled
+        t = np.where(ok, t, 0.0)[:, None]
+        xu = xu + t * s1
+        xd = xd + t * s2
+        ev = ev_t if ev_t is not None else model.evaluate(xu, xd, True)
+    else:
+        nu = np.where(done, nu, nu_new)
+    return np.stack([xu, xd], axis=-1), nu[:, None], it
+
+
 # --------------------------------------------------------------------------------------
 # Bandwidth needed for a task-bit target.
 # --------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class _Requirement:
+    """Least total bandwidth ``w`` (Hz) reaching a task-bit target, and its optimal split
+    ``(bu, bd)``; ``inf`` where no bandwidth suffices, 0 where none is needed."""
+
+    w: np.ndarray
+    bu: np.ndarray
+    bd: np.ndarray
+
+    def __getitem__(self, idx) -> _Requirement:
+        return _Requirement(self.w[idx], self.bu[idx], self.bd[idx])
+
+
+def _inverse_rate_log_derivatives(b: np.ndarray, c: np.ndarray, weight: np.ndarray | float):
+    """``f = weight/R(B)``, ``f'`` and ``B f''/f'`` (the log-log slope of ``-f'``)."""
+    lg = np.log1p(c / b)
+    q = c / (b + c)
+    rr = b * lg  # R ln 2
+    r1 = lg - q  # R' ln 2
+    inv = 1.0 / rr
+    f = weight * _LN2 * inv
+    f1 = -f * r1 * inv
+    # B f''/f' = -B (2 R'^2 - R R'')/(R R') with R'' ln 2 = -q^2 / B.
+    slope = -(2.0 * r1 * r1 + lg * q * q) / (lg * r1)
+    return f, f1, slope
+
+
+def _requirement_newton(
+    c_u: np.ndarray, c_d: np.ndarray, rho: np.ndarray, target: np.ndarray, *, max_iter: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(B_u, B_d, converged)`` minimizing ``B_u + B_d`` s.t. ``u(B_u) + v(B_d) = target``.
+
+    The KKT system of this convex problem is equal marginals and the target met:
+    ``log(u'/v') = 0``, ``log(u + v) = log(target)``. Newton in ``(log B_u, log B_d)``, where
+    both equations are close to linear across scales (steps capped at a factor e^2), from
+    the optimum for rates linear in bandwidth at fixed spectral efficiencies
+    (``B_u ~ sqrt(a)(sqrt(a) + sqrt(b))/target`` with ``a = ln2/(rho L_u)``, ``b = ln2/L_d``),
+    the efficiencies ``L`` refined by two fixed-point passes. Inputs of one shape.
+    """
+    shape = np.shape(target)
+    c_u, c_d, rho, target = (np.ravel(a) for a in (c_u, c_d, rho, target))
+    wu = 1.0 / rho
+    lu = np.full(c_u.shape, 10.0)
+    ld = lu
+    for _ in range(2):
+        a = np.sqrt(wu / lu)
+        b = np.sqrt(1.0 / ld)
+        scale = _LN2 * (a + b) / target
+        bu, bd = a * scale, b * scale
+        lu, ld = np.log1p(c_u / bu), np.log1p(c_d / bd)
+    log_target = np.log(target)
+    out_u, out_d = bu, bd
+    converged = np.zeros(bu.shape, dtype=bool)
+    # Iterate on the unconverged instances only (gathered when some converge).
+    idx = np.arange(bu.size)
+    s, t = np.log(bu), np.log(bd)
+    for _ in range(max_iter):
+        u, u1, su = _inverse_rate_log_derivatives(bu, c_u, wu)
+        v, v1, sd = _inverse_rate_log_derivatives(bd, c_d, 1.0)
+        g = u + v
+        e1 = np.log(u1 / v1)
+        e2 = np.log(g) - log_target
+        # Jacobian in (s, t) = (log B_u, log B_d): [[su, -sd], [B_u u'/g, B_d v'/g]].
+        a21 = bu * u1 / g
+        a22 = bd * v1 / g
+        det = su * a22 + sd * a21
+        ds = -(a22 * e1 + sd * e2) / det
+        dt = -(su * e2 - a21 * e1) / det
+        m = np.maximum(np.abs(ds), np.abs(dt))
+        cap = np.minimum(1.0, 2.0 / np.maximum(m, 1e-300))
+        s = s + cap * ds
+        t = t + cap * dt
+        bu, bd = np.exp(s), np.exp(t)
+        # Quadratic convergence: a step of 1e-9 leaves an error of order 1e-18.
+        conv = (m <= 1e-9) & np.isfinite(s) & np.isfinite(t)
+        if np.any(conv):
+            out_u[idx[conv]], out_d[idx[conv]] = bu[conv], bd[conv]
+            converged[idx[conv]] = True
+            keep = ~conv
+            if not np.any(keep):
+                break
+            idx, s, t, bu, bd = idx[keep], s[keep], t[keep], bu[keep], bd[keep]
+            c_u, c_d, wu, log_target = c_u[keep], c_d[keep], wu[keep], log_target[keep]
+    return out_u.reshape(shape), out_d.reshape(shape), converged.reshape(shape)
+
+
+def _requirement(
+    c_u: np.ndarray,
+    c_d: np.ndarray,
+    rho: np.ndarray,
+    gamma_s_per_bit: np.ndarray,
+    cycle_s: np.ndarray,
+    task_bits: np.ndarray,
+    *,
+    max_iter: int = 40,
+    w_cap: np.ndarray | None = None,
+) -> _Requirement:
+    """:func:`bandwidth_for_task_bits` with the optimal split (same broadcast shape).
+
+    ``w_cap`` (broadcastable): where the fast method does not converge, a requirement
+    above the cap is reported as ``inf`` without computing it (the joint solver only needs
+    to know that the loop does not fit in the cell)."""
+    c_u, c_d, rho, gam, t, d = np.broadcast_arrays(
+        *(np.asarray(a, dtype=float) for a in (c_u, c_d, rho, gamma_s_per_bit, cycle_s, task_bits))
+    )
+    with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
+        target = t / np.maximum(d, 0.0) - gam
+    limit = _LN2 * (1.0 / (rho * c_u) + 1.0 / c_d)
+    none_needed = ~(d > 0)
+    possible = (target > limit * (1.0 + 1e-12)) & ~none_needed
+    w = np.where(none_needed, 0.0, np.inf)
+    bu, bd = w.copy(), w.copy()
+    if np.any(possible):
+        args = [a[possible] for a in (c_u, c_d, rho, target)]
+        with np.errstate(all="ignore"):
+            bu_p, bd_p, ok = _requirement_newton(*args, max_iter=max_iter)
+        if not np.all(ok):
+            bad = np.flatnonzero(~ok)
+            redo = [a[bad] for a in args]
+            if w_cap is not None:
+                cap = np.broadcast_to(w_cap, c_u.shape)[possible][bad]
+                over = solve_p3(*redo[:3], cap).objective_s_per_bit >= redo[3]
+                bu_p[bad[over]] = bd_p[bad[over]] = np.inf
+                bad, redo = bad[~over], [a[~over] for a in redo]
+            if bad.size:
+                # Safeguarded fallback: bracketing Newton on W over exact (P3) splits.
+                w_r = _bandwidth_nested(*redo)
+                sol = solve_p3(redo[0], redo[1], redo[2], w_r)
+                bu_p[bad], bd_p[bad] = sol.bandwidth_ul_hz, sol.bandwidth_dl_hz
+        bu[possible], bd[possible] = bu_p, bd_p
+        w[possible] = bu_p + bd_p
+    return _Requirement(w, bu, bd)
+
+
 def bandwidth_for_task_bits(
     c_ul_hz: np.ndarray,
     c_dl_hz: np.ndarray,
@@ -416,27 +726,27 @@ def bandwidth_for_task_bits(
     cycle_s: np.ndarray,
     task_bits: np.ndarray,
     *,
-    max_iter: int = 80,
+    max_iter: int = 40,
 ) -> np.ndarray:
     """Smallest total bandwidth ``W`` whose optimal split gives ``D*(W) >= task_bits``.
 
-    Solves ``F*(W) = T / D - gamma`` for the (P3) value ``F*``, which is convex and
-    decreasing in ``W`` with limit ``ln 2 (1/(rho c_u) + 1/c_d)``; ``inf`` where the target is
-    below that limit (no bandwidth suffices). Safeguarded Newton on ``log F*`` in ``log W``.
+    With ``u = 1/(rho R_u)``, ``v = 1/R_d`` (eq. (4)) and the closed-form times (Theorem 1),
+    ``D*(W) >= D`` iff ``min_{B_u + B_d = W} u + v <= T/D - gamma``, so ``W`` solves the
+    convex problem ``min B_u + B_d`` s.t. ``u(B_u) + v(B_d) <= T/D - gamma``; see
+    :func:`_requirement_newton`. ``inf`` where the target is at or below the limit
+    ``ln 2 (1/(rho c_u) + 1/c_d)`` of infinite bandwidth; 0 where ``task_bits <= 0``.
     """
-    c_u, c_d, rho, gam, t, d = np.broadcast_arrays(
-        *(
-            np.asarray(a, dtype=float)
-            for a in (c_ul_hz, c_dl_hz, rho, gamma_s_per_bit, cycle_s, task_bits)
-        )
-    )
-    target = t / np.maximum(d, 1e-300) - gam
-    limit = _LN2 * (1.0 / (rho * c_u) + 1.0 / c_d)
-    possible = target > limit * (1.0 + 1e-12)
-    out = np.full(c_u.shape, np.inf)
-    if not np.any(possible):
-        return out
-    c_u, c_d, rho, target = (a[possible] for a in (c_u, c_d, rho, target))
+    return _requirement(
+        c_ul_hz, c_dl_hz, rho, gamma_s_per_bit, cycle_s, task_bits, max_iter=max_iter
+    ).w
+
+
+def _bandwidth_nested(
+    c_u: np.ndarray, c_d: np.ndarray, rho: np.ndarray, target: np.ndarray, max_iter: int = 200
+) -> np.ndarray:
+    """Reference for :func:`_requirement_newton`: solve ``F*(W) = target`` for the (P3)
+    value ``F*`` (convex, decreasing in ``W``) by safeguarded Newton on ``log F*`` in
+    ``log W``, each step an exact (P3) solve. Slower, but globally convergent."""
     log_target = np.log(target)
     # Bracket in s = log W: F*(W) decreases from inf to the limit.
     s = np.log(np.maximum(c_u, c_d))
@@ -463,8 +773,7 @@ def bandwidth_for_task_bits(
         s = s_new
         if np.all(done):
             break
-    out[possible] = np.exp(s)
-    return out
+    return np.exp(s)
 
 
 def _penalty_task_bits(prob: JointProblem) -> np.ndarray:
@@ -499,29 +808,22 @@ def _split_point(prob: JointProblem, served: np.ndarray, w: np.ndarray, y: np.nd
     return np.stack(parts, axis=-1)
 
 
-def _required_bandwidth(
-    prob: JointProblem, y: np.ndarray | None, mask: np.ndarray | None = None
-) -> np.ndarray:
-    """Bandwidth each loop needs to beat its penalty (or to be stable, without one); only
-    where ``mask`` (NaN elsewhere)."""
+def _required_bandwidth(prob: JointProblem, y: np.ndarray | None) -> _Requirement:
+    """Bandwidth (and its split) each loop needs to beat its penalty, or to be stable
+    without one, at CPU shares ``y`` (shared CPU) or its own CPU."""
     gam = _gamma(prob, y)[0]
     d_req = _penalty_task_bits(prob)
     # Strictly inside: the stable domain is open (D > a) and the cap is tight at D_P.
     d_req = d_req + 1e-9 * np.maximum(1.0, np.abs(d_req))
-    if mask is None:
-        return bandwidth_for_task_bits(
-            prob.c_ul_hz, prob.c_dl_hz, prob.rho, gam, prob.cycle_s, d_req
-        )
-    out = np.full(prob.shape, np.nan)
-    out[mask] = bandwidth_for_task_bits(
-        prob.c_ul_hz[mask],
-        prob.c_dl_hz[mask],
-        prob.rho[mask],
-        gam[mask],
-        prob.cycle_s[mask],
-        d_req[mask],
+    return _requirement(
+        prob.c_ul_hz,
+        prob.c_dl_hz,
+        prob.rho,
+        gam,
+        prob.cycle_s,
+        d_req,
+        w_cap=prob.bandwidth_hz[:, None],
     )
-    return out
 
 
 def _greedy_served(w_req: np.ndarray, bandwidth: np.ndarray, allowed: np.ndarray) -> np.ndarray:
@@ -542,32 +844,61 @@ def _cpu_share(prob: JointProblem, served: np.ndarray) -> np.ndarray | None:
 
 
 def _solve_served(
-    prob: JointProblem, served: np.ndarray, w_req: np.ndarray | None = None
+    prob: JointProblem, served: np.ndarray, req: _Requirement | None = None
 ) -> tuple[np.ndarray, ...]:
-    """Convex solve for given served sets. Start: equal shares if every served loop is then
-    inside its domain, else the bandwidth each needs plus an equal part of the rest
-    (``w_req``, computed here unless given for the same CPU shares)."""
-    y = _cpu_share(prob, served)
-    n_served = np.maximum(served.sum(axis=1, keepdims=True), 1)
-    b = prob.bandwidth_hz[:, None]
-    x0 = _split_point(prob, served, np.broadcast_to(b / n_served, prob.shape), y)
-    need = _penalty_task_bits(prob)
-    if np.any(np.isfinite(need)):
-        _, d0 = _evaluate(prob, x0, derivatives=False)
-        bad = served & ~(d0 > need + 1e-9 * np.maximum(1.0, np.abs(need)))
-        rows = np.any(bad, axis=1)
-        if np.any(rows):
-            if w_req is None:
-                w_req = _required_bandwidth(prob, y)
-            req = np.where(served & np.isfinite(w_req), w_req, 0.0)
-            spare = (b[:, 0] - req.sum(axis=1))[:, None] / n_served
-            x1 = _split_point(prob, served, req + spare, y)
-            x0 = np.where(rows[:, None, None], x1, x0)
+    """Convex solve for given served sets from :func:`_start_point` (``req``: requirements
+    at the served set's CPU shares, computed here unless given)."""
+    x0 = _start_point(prob, served, req)
+    if not prob.cpu_shared:
+        return _newton_bandwidth(prob, x0, served)
     return _newton(prob, x0, served)
 
 
+def _start_point(
+    prob: JointProblem, served: np.ndarray, req: _Requirement | None = None
+) -> np.ndarray:
+    """Each served loop's requirement plus an equal part of the spare bandwidth, split in
+    the requirement's UL/DL ratio: strictly inside every served loop's domain (where the
+    set fits), since D grows with both bandwidths."""
+    y = _cpu_share(prob, served)
+    if req is None:
+        req = _required_bandwidth(prob, y)
+    b = prob.bandwidth_hz[:, None]
+    n_served = np.maximum(served.sum(axis=1, keepdims=True), 1)
+    finite = np.isfinite(req.w)
+    w_req = np.where(served & finite, req.w, 0.0)
+    total = w_req.sum(axis=1, keepdims=True)
+    fit = total < b
+    spare = np.where(fit, (b - total) / n_served, 0.0)
+    # A set that does not fit (explored by the served-set search): shrink the requirements
+    # to fit. That start is outside the domain, the Newton method stops there, and the set
+    # is valued as what it is, a feasible allocation with some loops at their penalty.
+    shrink = np.where(fit, 1.0, b / np.maximum(total, 1e-300))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        phi = req.bu / req.w
+        # No requirement (dynamic mode without a cap): the linear-rate split of solve_p3.
+        lu = np.log1p(2.0 * prob.c_ul_hz / spare)
+        ld = np.log1p(2.0 * prob.c_dl_hz / spare)
+        ratio = np.sqrt(ld / (prob.rho * lu))
+    phi = np.where(req.w > 0, phi, np.where(np.isfinite(ratio), ratio / (1.0 + ratio), 0.5))
+    tiny = np.where(finite, 0.0, 1e-300)
+    bu = np.where(finite, req.bu, 0.0) * shrink + phi * spare + tiny
+    bd = np.where(finite, req.bd, 0.0) * shrink + (1.0 - phi) * spare + tiny
+    parts = [np.where(served, bu / b, 0.0), np.where(served, bd / b, 0.0)]
+    if prob.cpu_shared:
+        parts.append(np.where(served, y, 0.0))
+    return np.stack(parts, axis=-1)
+
+
+def _cost_and_bits(prob: JointProblem, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-loop cost and task bits at x (the closed-form path for per-loop CPU)."""
+    if prob.cpu_shared:
+        return _evaluate(prob, x, derivatives=False)
+    return _BandwidthModel(prob).evaluate(x[..., 0], x[..., 1], False)
+
+
 def _objective(prob: JointProblem, x: np.ndarray, served: np.ndarray) -> tuple[np.ndarray, ...]:
-    c, d = _evaluate(prob, x, derivatives=False)
+    c, d = _cost_and_bits(prob, x)
     if np.all(np.isfinite(prob.penalty)):
         cost = np.where(served, np.minimum(c, prob.penalty), prob.penalty)
     else:
@@ -604,14 +935,17 @@ ENUMERATE_MAX_K = 8
 enumerating every served set in one batched solve (2^K convex problems)."""
 
 
-def _enumerate_served(prob: JointProblem, allowed: np.ndarray) -> tuple[np.ndarray, ...]:
-    """Exact served set by exhaustion over the subsets of the allowed loops."""
+def _enumerate_served(
+    prob: JointProblem, allowed: np.ndarray, req: _Requirement | None
+) -> tuple[np.ndarray, ...]:
+    """Exact served set by exhaustion over the subsets of the allowed loops (``req``: the
+    requirements, when they do not depend on the served set, i.e. per-loop CPU)."""
     n, k = prob.shape
     subsets = ((np.arange(2**k)[:, None] >> np.arange(k)) & 1).astype(bool)  # (S, K)
     cells = np.repeat(np.arange(n), len(subsets))
     served = np.tile(subsets, (n, 1)) & allowed[cells]
     big = _repeat_cells(prob, cells)
-    x, nu, it = _solve_served(big, served)
+    x, nu, it = _solve_served(big, served, None if req is None else req[cells])
     cost, _ = _objective(big, x, served)
     val = cost.sum(axis=1).reshape(n, len(subsets))
     pick = np.arange(n) * len(subsets) + np.argmin(val, axis=1)
@@ -633,7 +967,6 @@ def _alone_cost(prob: JointProblem) -> np.ndarray:
 def _drop_bounds(
     prob: JointProblem,
     allowed: np.ndarray,
-    alone: np.ndarray,
     x: np.ndarray,
     nu: np.ndarray,
     served: np.ndarray,
@@ -650,14 +983,19 @@ def _drop_bounds(
     ``base = sum_allowed alone_j + sum_not_allowed P_j``, ``d_j = P_j - alone_j > 0``.
     """
     pen = prob.penalty
-    c, _ = _evaluate(prob, x, derivatives=False)
+    c, _ = _cost_and_bits(prob, x)
     e = _constraint_matrix(x.shape[-1])
     priced = np.where(served, c, 0.0) + np.einsum("nkp,mp,nm->nk", x, e, np.maximum(nu, 0.0))
     tangent = (served == allowed).all(axis=1)
-    base = np.where(tangent, best, np.where(allowed, alone, pen).sum(axis=1))
-    d_tan = np.where(allowed, pen - priced, np.inf)
-    d_crude = np.where(allowed, pen - alone, np.inf)
-    return base, np.where(tangent[:, None], d_tan, d_crude)
+    base = best.copy()
+    d = np.where(allowed, pen - priced, np.inf)
+    crude = np.flatnonzero(~tangent)
+    if crude.size:
+        alone = _alone_cost(_repeat_cells(prob, crude))
+        ok = allowed[crude]
+        base[crude] = np.where(ok, alone, pen[crude]).sum(axis=1)
+        d[crude] = np.where(ok, pen[crude] - alone, np.inf)
+    return base, d
 
 
 def _branch_and_bound(
@@ -670,6 +1008,7 @@ def _branch_and_bound(
     served: np.ndarray,
     best: np.ndarray,
     it: int,
+    req: _Requirement | None = None,
 ) -> tuple[np.ndarray, ...]:
     """Best-first search over the set ``Z`` of given-up loops, per open cell.
 
@@ -694,6 +1033,7 @@ def _branch_and_bound(
             continue
         root_bound = base[cell] + dc[flip].sum()
         sub = _repeat_cells(prob, np.array([cell]))
+        sub_req = None if req is None else req[np.array([cell])]
         # Heap of (bound, last index in `order`, indices of T).
         heap: list[tuple[float, int, tuple[int, ...]]] = [(root_bound, -1, ())]
         tried = 0
@@ -717,7 +1057,7 @@ def _branch_and_bound(
             if np.array_equal(cand, served[cell]) or not np.any(cand):
                 continue
             tried += 1
-            xc, nuc, itc = _solve_served(sub, cand[None])
+            xc, nuc, itc = _solve_served(sub, cand[None], sub_req)
             it += itc
             cost, _ = _objective(sub, xc, cand[None])
             if not np.all(np.isfinite(cost)):
@@ -757,45 +1097,28 @@ def _solve_joint(prob: JointProblem) -> JointSolution:
     without penalties the problem is convex for the served set and step 2 is all.
     """
     n, k = prob.shape
-    it = 0
-    alone = _alone_cost(prob)
-    allowed = alone < prob.penalty
-    n_allowed = np.maximum(allowed.sum(axis=1, keepdims=True), 1)
+    b = prob.bandwidth_hz
+    # A loop is worth serving iff it beats its penalty with the whole cell (and all the
+    # CPU) to itself, i.e. iff its requirement then is below the cell's bandwidth.
+    req = req_alone = _required_bandwidth(prob, np.ones(prob.shape) if prob.cpu_shared else None)
+    allowed = req_alone.w < b[:, None]
     served = allowed.copy()
-    # Do all allowed loops fit? Equal shares tell at once in the common case.
-    x_try = _split_point(
-        prob,
-        served,
-        np.broadcast_to(prob.bandwidth_hz[:, None] / n_allowed, prob.shape),
-        _cpu_share(prob, served),
-    )
-    _, d_try = _evaluate(prob, x_try, derivatives=False)
-    need = _penalty_task_bits(prob)
-    doubt = np.any(allowed & ~(d_try > need), axis=1)
-    w_req = None
-    if np.any(doubt):
-        # Only the loops short at equal shares need their requirement computed: the others
-        # need at most their equal share. If that estimate fits, every allowed loop fits.
-        share = np.broadcast_to(prob.bandwidth_hz[:, None] / n_allowed, prob.shape)
-        short = allowed & ~(d_try > need) & doubt[:, None]
-        w_est = np.where(short, _required_bandwidth(prob, _cpu_share(prob, served), short), share)
-        w_est = np.where(allowed, w_est, 0.0)
-        fits = w_est.sum(axis=1) < prob.bandwidth_hz * (1.0 - 1e-9)
-        w_req = w_est
-        if not np.all(fits | ~doubt):
-            w_full = _required_bandwidth(prob, _cpu_share(prob, served))
-            greedy = _greedy_served(w_full, prob.bandwidth_hz, allowed)
-            redo = doubt & ~fits
-            served = np.where(redo[:, None], greedy, served)
-            w_req = np.where(redo[:, None], w_full, w_est)
+    if prob.cpu_shared:
+        req = _required_bandwidth(prob, _cpu_share(prob, served))
+    fits = np.where(served, req.w, 0.0).sum(axis=1) < b * (1.0 - 1e-9)
+    if not np.all(fits):
+        # Not all fit: serve the most that do (ascending requirement).
+        greedy = _greedy_served(req.w, b, allowed)
+        served = np.where(fits[:, None], served, greedy)
         if prob.cpu_shared:
-            w_req = None  # CPU shares may have changed with the served set
-    x, nu, it = _solve_served(prob, served, w_req)
+            # Fewer served loops get more CPU each: requirements only drop, all still fit.
+            req = _required_bandwidth(prob, _cpu_share(prob, served))
+    x, nu, it = _solve_served(prob, served, req)
     cost, d = _objective(prob, x, served)
     gap = np.zeros(n)
     if np.all(np.isfinite(prob.penalty)):
         best = cost.sum(axis=1)
-        base, d_drop = _drop_bounds(prob, allowed, alone, x, nu, served, best)
+        base, d_drop = _drop_bounds(prob, allowed, x, nu, served, best)
         # Proven when no set of given-up loops has a bound below the root's cost: the
         # lowest bound is base + (sum of the negative d_j), or base + min d if none is.
         finite = np.isfinite(d_drop)
@@ -806,7 +1129,9 @@ def _solve_joint(prob: JointProblem) -> JointSolution:
         open_cells = np.flatnonzero(~proven)
         if open_cells.size and k <= ENUMERATE_MAX_K:
             xs, nus, ss, it_e = _enumerate_served(
-                _repeat_cells(prob, open_cells), allowed[open_cells]
+                _repeat_cells(prob, open_cells),
+                allowed[open_cells],
+                None if prob.cpu_shared else req[open_cells],
             )
             x[open_cells], nu[open_cells], served[open_cells] = xs, nus, ss
             it += it_e
@@ -822,6 +1147,7 @@ def _solve_joint(prob: JointProblem) -> JointSolution:
                 served[open_cells].copy(),
                 best[open_cells].copy(),
                 0,
+                None if prob.cpu_shared else req[open_cells],
             )
             x[open_cells], nu[open_cells], served[open_cells] = xs, nus, ss
             gap[open_cells] = gs

@@ -36,7 +36,8 @@ def _problem(env: gym.Env) -> JointProblem:
     return JointOptimal(env).problem(read_cell_state(env))
 
 
-def decision_times(k: int, cycles: int) -> float:
+def decision_times(k: int, cycles: int) -> np.ndarray:
+    """Seconds per ``predict`` over ``cycles`` consecutive cycles of one episode."""
     env = gym.make(ENV_ID, n_loops=k)
     scheme = JointOptimal(env)
     obs, _ = env.reset(seed=k)
@@ -47,7 +48,7 @@ def decision_times(k: int, cycles: int) -> float:
         action, _ = scheme.predict(obs)
         times.append(time.perf_counter() - t0)
         obs, *_ = env.step(action)
-    return float(np.median(times))
+    return np.array(times)
 
 
 def slsqp_time(k: int) -> tuple[float, float, float]:
@@ -90,12 +91,15 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     ks = (4, 16, 64, 256, 1024)
     cycles = 5 if args.quick else 30
-    print("JointOptimal decision time per cycle (median):")
+    print("JointOptimal decision time per cycle (median; mean and max over the cycles):")
     times = []
     for k in ks:
         t = decision_times(k, cycles)
-        times.append(t)
-        print(f"  K={k:5d}: {t * 1e3:8.3f} ms")
+        times.append(float(np.median(t)))
+        print(
+            f"  K={k:5d}: {np.median(t) * 1e3:8.3f} ms"
+            f"   (mean {t.mean() * 1e3:7.3f}, max {t.max() * 1e3:7.3f})"
+        )
     slope = float(np.polyfit(np.log(ks), np.log(times), 1)[0])
     print(f"  scaling exponent (log t vs log K): {slope:.2f}  (K log K would read about 1.1)")
     t_slsqp, t_joint8, slsqp_gap = slsqp_time(8)

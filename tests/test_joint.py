@@ -327,3 +327,48 @@ def test_invalid_problem_raises() -> None:
         JointProblem.from_loops([loop], bandwidth_hz=1e6, cost_mode="nope")
     with pytest.raises(ValueError, match="penalty"):
         JointProblem.from_loops([loop], bandwidth_hz=1e6, penalty=-1.0)
+
+
+def test_bandwidth_for_task_bits_meets_target_exactly() -> None:
+    """The 2-D Newton requirement against its definition (the (P3) value at W equals the
+    target, and 1e-6 less bandwidth misses it) and against the nested bracketing solve."""
+    from baselines.joint import _LN2, _bandwidth_nested, bandwidth_for_task_bits
+
+    rng = np.random.default_rng(7)
+    n = 3000
+    c_u, c_d = 10 ** rng.uniform(3, 10, (2, n))
+    rho = rng.uniform(0.005, 0.5, n)
+    gamma = rng.uniform(0.0, 1e-6, n)
+    cycle = rng.choice([0.01, 0.05], n)
+    limit = _LN2 * (1 / (rho * c_u) + 1 / c_d)
+    target = limit * (1 + 10 ** rng.uniform(-3, 3, n))
+    task_bits = cycle / (target + gamma)
+    w = bandwidth_for_task_bits(c_u, c_d, rho, gamma, cycle, task_bits)
+    assert np.all(np.isfinite(w)) and np.all(w > 0)
+    f_at = solve_p3(c_u, c_d, rho, w).objective_s_per_bit
+    np.testing.assert_allclose(f_at, target, rtol=1e-9)
+    assert np.all(solve_p3(c_u, c_d, rho, w * (1 - 1e-6)).objective_s_per_bit > target)
+    np.testing.assert_allclose(w, _bandwidth_nested(c_u, c_d, rho, target), rtol=1e-9)
+    # Below the infinite-bandwidth limit nothing suffices; no task bits need no bandwidth.
+    out = bandwidth_for_task_bits(c_u[:3], c_d[:3], rho[:3], 0.0, 1.0, [1 / limit[0], 0.0, -1.0])
+    assert np.isinf(out[0]) and out[1] == 0.0 and out[2] == 0.0
+
+
+def test_bandwidth_newton_equals_general_newton() -> None:
+    """The closed-form 2x2 Newton path (per-loop CPU) and the general batched-linear-algebra
+    path reach the same optimum and price from the same start."""
+    from baselines.joint import _newton, _newton_bandwidth, _start_point
+
+    rng = np.random.default_rng(11)
+    for _ in range(20):
+        prob = random_problem(rng, 6)
+        served = solve_joint(prob).served[None]
+        with np.errstate(all="ignore"):
+            x0 = _start_point(prob, served)
+            c0, _ = _evaluate(prob, x0, derivatives=False)
+        assert np.all(np.isfinite(c0[served]))  # the start is inside the domain
+        with np.errstate(all="ignore"):
+            xa, nua, _ = _newton(prob, x0, served)
+            xb, nub, _ = _newton_bandwidth(prob, x0, served)
+        np.testing.assert_allclose(xb, xa, rtol=1e-7, atol=1e-12)
+        np.testing.assert_allclose(nub, nua, rtol=1e-6)
