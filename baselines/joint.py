@@ -29,7 +29,14 @@ Method. For a fixed served set, a feasible-start primal-dual Newton method on th
 (Boyd & Vandenberghe, Alg. 10.2), vectorized over loops and over a batch of cells: each loop
 contributes a 2x2 (3x3 with CPU) Hessian block; the coupling enters through a 1x1 (2x2)
 Schur complement whose solution is the bandwidth (CPU) price. Backtracking keeps every
-iterate in the stable domain. It stops at Newton decrement ``lambda^2/2 <= 1e-13 f``.
+iterate in the stable domain. It stops at Newton decrement ``lambda^2/2 <= 1e-15 f``, then
+takes one polishing step. With per-loop CPU the 2x2 blocks are inverted in closed form
+(:class:`_BandwidthModel`, :func:`_newton_bandwidth`); the start gives each served loop the
+bandwidth it needs to beat its penalty plus an equal part of the rest, which lies strictly
+inside the domain. That requirement is the convex problem ``min B_u + B_d`` s.t.
+``1/(rho R_u) + 1/R_d <= T/D - alpha/(rho f)``, whose KKT system (equal marginals, target
+met) is solved by a 2-D Newton method in ``(log B_u, log B_d)`` (:func:`_requirement_newton`,
+a few iterations; a bracketing fallback covers the rest).
 
 The penalty makes the stationary problem non-convex (which loops to give up is a choice).
 It is solved exactly by branch and bound over the set of given-up loops: any solution that
