@@ -1,6 +1,8 @@
 """Speed of the multi-loop env beside Gymnasium's CartPole, in one run.
 
-``python -m benchmarks.env_speed`` prints, each the best of a few interleaved repeats:
+``python -m benchmarks.env_speed`` prints, each the best of a few interleaved repeats (the
+order within a pair alternates, so neither side always runs right after the other; on a
+shared machine run it a few times, the ratios are what compare):
 
 * single env: steps/s of ``sc3env/MultiLoop-v0`` (K = 4) and of ``CartPole-v1``, both made
   with ``gymnasium.make`` (default wrappers) and stepped with pre-drawn actions (reset on
@@ -64,7 +66,7 @@ def _best(fn: Callable[[], float], repeats: int) -> float:
 def main(argv: list[str] | None = None) -> dict[str, float]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=1.5, help="per measurement")
-    parser.add_argument("--repeats", type=int, default=3, help="interleaved repeats (best)")
+    parser.add_argument("--repeats", type=int, default=5, help="interleaved repeats (best)")
     parser.add_argument("--num-envs", type=int, default=1024)
     parser.add_argument("--single-loops", type=int, default=4)
     parser.add_argument("--vector-loops", type=int, default=8)
@@ -74,9 +76,12 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     cart = gym.make("CartPole-v1")
     print(f"single env wrappers: {mine}  vs  {cart}")
     s_mine = s_cart = 0.0
-    for _ in range(args.repeats):
-        s_cart = max(s_cart, _single_rate(cart, args.seconds))
-        s_mine = max(s_mine, _single_rate(mine, args.seconds))
+    for i in range(args.repeats):
+        for which in (0, 1) if i % 2 == 0 else (1, 0):
+            if which == 0:
+                s_cart = max(s_cart, _single_rate(cart, args.seconds))
+            else:
+                s_mine = max(s_mine, _single_rate(mine, args.seconds))
 
     n = args.num_envs
     vmine = gym.make_vec(
@@ -87,9 +92,12 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     )
     vcart = gym.make_vec("CartPole-v1", num_envs=n, vectorization_mode="vector_entry_point")
     v_mine = v_cart = 0.0
-    for _ in range(args.repeats):
-        v_cart = max(v_cart, _vector_rate(vcart, args.seconds))
-        v_mine = max(v_mine, _vector_rate(vmine, args.seconds))
+    for i in range(args.repeats):
+        for which in (0, 1) if i % 2 == 0 else (1, 0):
+            if which == 0:
+                v_cart = max(v_cart, _vector_rate(vcart, args.seconds))
+            else:
+                v_mine = max(v_mine, _vector_rate(vmine, args.seconds))
 
     k1, k2 = args.single_loops, args.vector_loops
     rows = [

@@ -36,6 +36,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import cached_property
+from typing import Any
 
 import numpy as np
 import scipy.special
@@ -282,24 +283,93 @@ def draw_innovations(
     return normals, uniforms
 
 
+_LFILTER_MAX_SERIES = 1024
+"""Up to this many series (a single env has 16 for K = 4), :func:`_ar1` runs in
+``scipy.signal.lfilter`` (one C loop per distinct coefficient); beyond, a numpy loop over
+time vectorized over the series is faster. Both compute ``coef * y + drive`` in the same
+two roundings, so they agree bit for bit (``tests/test_channel.py``)."""
+
+
 def _ar1(x0: np.ndarray, coef: np.ndarray, drive: np.ndarray) -> np.ndarray:
     """``y_t = coef y_{t-1} + drive_t`` for ``t = 1..C`` (time on axis 0) from ``y_0 = x0``;
     overwrites and returns ``drive`` (real, or complex with a real ``coef``).
 
-    A plain loop over time, vectorized over envs, links and loops (``coef`` is per loop,
-    the last axis): every series is the exact sequential recursion, whatever the batch
-    around it, so a batch of envs reproduces single envs bit for bit.
+    Every series is the exact sequential recursion (a multiplication, then an addition),
+    whatever the batch around it, so a batch of envs reproduces single envs bit for bit.
     """
     if np.iscomplexobj(drive):  # the same recursion on the real and imaginary parts
         _ar1(x0.view(np.float64), np.repeat(coef, 2), drive.view(np.float64))
         return drive
     coef = np.ascontiguousarray(np.broadcast_to(coef, x0.shape))
+    if x0.size <= _LFILTER_MAX_SERIES and drive.shape[0] > 4 and drive.flags.c_contiguous:
+        return _ar1_lfilter(x0, coef, drive)
+    return _ar1_loop(x0, coef, drive)
+
+
+def _ar1_loop(x0: np.ndarray, coef: np.ndarray, drive: np.ndarray) -> np.ndarray:
     tmp = np.empty_like(x0)
     prev = x0
     for row in drive:
         np.multiply(prev, coef, out=tmp)
         np.add(row, tmp, out=row)
         prev = row
+    return drive
+
+
+_LINEAR_FILTER: list = []  # [f] once resolved: lfilter's C core, or scipy's public lfilter
+
+
+def _linear_filter() -> Any:
+    """``f(b, a, x, axis, zi) -> (y, zf)``: scipy's C core of ``lfilter`` (skipping its
+    array-API wrapper, ~15 us a call) when present and exact on a probe, else ``lfilter``."""
+    if not _LINEAR_FILTER:
+        from scipy.signal import lfilter
+
+        def public(b: Any, a: Any, x: Any, axis: int, zi: Any) -> Any:
+            return lfilter(b, a, x, axis=axis, zi=zi)
+
+        f = public
+        try:
+            from scipy.signal._sigtools import _linear_filter as core
+
+            rng = np.random.default_rng(0)
+            x = rng.standard_normal((3, 40))
+            zi = rng.standard_normal((3, 1))
+            b, a = np.array([1.0, 0.0]), np.array([1.0, -0.8])
+            y, zf = core(b, a, x, -1, zi)
+            ref, ref_zf = public(b, a, x, -1, zi)
+            if np.array_equal(y, ref) and np.array_equal(zf, ref_zf):
+                f = core
+        except Exception:  # any trouble with the private core: the public API
+            f = public
+        _LINEAR_FILTER.append(f)
+    return _LINEAR_FILTER[0]
+
+
+def _ar1_lfilter(x0: np.ndarray, coef: np.ndarray, drive: np.ndarray) -> np.ndarray:
+    """:func:`_ar1` through ``lfilter(b=[1, 0], a=[1, -c])``, series by distinct ``c``.
+
+    Its direct form II transposed computes ``y_t = z + 1 * x_t`` with ``z = 0 * x - (-c)
+    y_{t-1}``, i.e. ``x_t + c y_{t-1}`` in the loop's roundings (products by 1 and 0 are
+    exact; with ``zi = c y_0`` the first output is ``x_1 + c y_0``).
+    """
+    lfilt = _linear_filter()
+    flat = drive.reshape(drive.shape[0], -1)
+    cf = coef.reshape(-1)
+    x0f = np.ascontiguousarray(x0).reshape(-1)
+    values = np.unique(cf)
+    b = np.array([1.0, 0.0])
+    if values.size == 1:
+        val = values[0]
+        seg = np.ascontiguousarray(flat.T)
+        y, _ = lfilt(b, np.array([1.0, -val]), seg, -1, (x0f * val)[:, None])
+        flat[...] = y.T
+        return drive
+    for val in values:
+        cols = np.flatnonzero(cf == val)
+        seg = np.ascontiguousarray(flat[:, cols].T)
+        y, _ = lfilt(b, np.array([1.0, -val]), seg, -1, (x0f[cols] * val)[:, None])
+        flat[:, cols] = y.T
     return drive
 
 

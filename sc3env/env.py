@@ -300,9 +300,67 @@ def gain_center_db(scenario: Scenario) -> float:
     return float(-np.mean(params.static_path_loss_db))
 
 
+def _np_sum(vals: list[float]) -> float:
+    """``np.add.reduce`` of a 1-D float64 array, bit for bit, from its ``tolist()``.
+
+    numpy's pairwise summation (``pairwise_sum`` in its loops): below 8 terms a plain
+    loop from ``-0.0``; up to 128, eight interleaved partial sums; beyond, halves at a
+    multiple of 8. :class:`_Core` checks it against numpy for its K (and falls back to
+    numpy where it ever disagrees); the vector env reduces with numpy itself.
+    """
+    n = len(vals)
+    if n < 8:
+        res = -0.0
+        for x in vals:
+            res += x
+        return res
+    return _pairwise(vals, 0, n)
+
+
+def _pairwise(v: list[float], lo: int, n: int) -> float:
+    if n < 8:
+        res = -0.0
+        for i in range(lo, lo + n):
+            res += v[i]
+        return res
+    if n <= 128:
+        r = v[lo : lo + 8]
+        end = lo + n - n % 8
+        for i in range(lo + 8, end, 8):
+            for j in range(8):
+                r[j] += v[i + j]
+        res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
+        for i in range(end, lo + n):
+            res += v[i]
+        return res
+    n2 = n // 2
+    n2 -= n2 % 8
+    return _pairwise(v, lo, n2) + _pairwise(v, lo + n2, n - n2)
+
+
+def _np_sum_agrees(n: int, trials: int = 64) -> bool:
+    """Whether :func:`_np_sum` reproduces ``np.add.reduce`` on random length-``n`` rows
+    of wide dynamic range (reordered sums differ on such data almost surely)."""
+    rng = np.random.default_rng(n)
+    x = rng.standard_normal((trials, n)) * 10.0 ** rng.uniform(-6.0, 6.0, (trials, n))
+    ref = np.add.reduce(x, axis=-1)
+    return all(_np_sum(row.tolist()) == r for row, r in zip(x, ref.tolist(), strict=True))
+
+
+_FLOAT_DTYPES = (np.dtype(np.float32), np.dtype(np.float64))
+
+
 def _check_action(action: Any, shape: tuple[int, ...]) -> np.ndarray:
-    """float64 copy of ``action`` clipped to [-1, 1]; ValueError on shape or NaN/inf."""
-    a = np.array(action, dtype=np.float64)
+    """``action`` as a float array clipped to [-1, 1]; ValueError on shape or NaN/inf.
+
+    A float32/float64 ndarray already in range comes back as is (not copied: the step
+    never writes to it; float32 is widened exactly by the first float64 operation);
+    anything else comes back as a new float64 array.
+    """
+    if type(action) is np.ndarray and action.dtype in _FLOAT_DTYPES:
+        a = action
+    else:
+        a = np.array(action, dtype=np.float64)
     if a.shape != shape:
         raise ValueError(f"action must have shape {shape}, got {a.shape}")
     if a.ndim == 1:  # one env: builtins on a short list beat numpy reductions
@@ -310,12 +368,17 @@ def _check_action(action: Any, shape: tuple[int, ...]) -> np.ndarray:
         total = sum(vals)
         ok = total == total and min(vals) >= -1.0 and max(vals) <= 1.0  # NaN != NaN
     else:
-        ok = a.min() >= -1.0 and a.max() <= 1.0
+        ok = a.min() >= -1.0 and a.max() <= 1.0  # NaN fails both
     if not ok:
-        if not np.all(np.isfinite(a)):
-            raise ValueError("action must be finite (got NaN or inf)")
-        np.clip(a, -1.0, 1.0, out=a)
+        a = _clipped(a)
     return a
+
+
+def _clipped(a: np.ndarray) -> np.ndarray:
+    """A new float64 array: ``a`` clipped to [-1, 1]; ValueError on NaN/inf."""
+    if not np.all(np.isfinite(a)):
+        raise ValueError("action must be finite (got NaN or inf)")
+    return np.clip(a, -1.0, 1.0, dtype=np.float64)
 
 
 class _Core:
@@ -379,7 +442,42 @@ class _Core:
         self._cpu = full(c.cpu_hz, shape_k)
         self._neg_inv_k = -1.0 / k
         self._shape_2k = shape_2k
+        # Scratch buffers of the fused step (never handed out) and views into them.
+        self._x = np.empty(shape_2k)  # KAPPA a, then e^(KAPPA a) = [u | v]
+        self._one_plus_v = np.empty(shape_k)
+        self._y = np.empty(shape_2k)  # c/B, then R ln2
+        self._inv = np.empty(shape_2k)  # [1/(rho R_u) | 1/R_d]
+        self._g = np.empty(shape_k)
+        self._make_views()
+        # The stationary cost inline (same operations as StationaryCost.step).
+        self._inline_cost = type(self.cost) is StationaryCost
+        # Python-side sums replace np.add.reduce for one env where they agree bit for bit.
+        self._py_sum = not batch and _np_sum_agrees(k)
         self.last_info: dict[str, np.ndarray] | None = None
+
+    _VIEWS = ("_u", "_v", "_inv_u", "_inv_d", "_gains_ul", "_gains_dl")
+
+    def _make_views(self) -> None:
+        """Views into the scratch buffers and the chunk's gains (made once, not per step)."""
+        k = self.k
+        self._u = self._x[..., :k]
+        self._v = self._x[..., k:]
+        self._inv_u = self._inv[..., :k]
+        self._inv_d = self._inv[..., k:]
+        if hasattr(self, "_gains"):
+            self._gains_ul = self._gains[..., :k]
+            self._gains_dl = self._gains[..., k:]
+
+    def __getstate__(self) -> dict[str, Any]:
+        # Copies (copy.deepcopy, pickle) do not keep views views: rebuild them instead.
+        state = self.__dict__.copy()
+        for name in self._VIEWS:
+            state.pop(name, None)
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._make_views()
 
     # -- episode start and channel chunks ------------------------------------------------
     def begin(self, rngs: Sequence[np.random.Generator]) -> np.ndarray:
@@ -388,7 +486,10 @@ class _Core:
         # trace) depends on the seed only, never on actions.
         seeds = [rng.integers(0, 2**63, size=2) for rng in rngs]
         self._ch_rngs = [np.random.default_rng(int(s[0])) for s in seeds]
-        cost_rngs = [np.random.default_rng(int(s[1])) for s in seeds]
+        if type(self.cost).reset is CostModel.reset:  # a model without randomness
+            cost_rngs: list[np.random.Generator] = []
+        else:
+            cost_rngs = [np.random.default_rng(int(s[1])) for s in seeds]
         n_init, m_init = ch.initial_sizes(self.params)
         (n0, m0), (normals, uniforms) = self._draw(n_init, m_init)
         state = ch.initial_state_from(self.params, n0, m0)
@@ -410,18 +511,26 @@ class _Core:
         nn, nu = self.params.innovation_sizes
         csi = 2 * self.k if self.scenario.csi_noise_std_db > 0 else 0
         c = self.chunk_cycles
-        normals = [r.standard_normal(n_init + c * (nn + csi)) for r in self._ch_rngs]
-        uniforms = [r.random(m_init + c * nu) for r in self._ch_rngs]
+        rngs = self._ch_rngs
         if not self.batch:
-            x, y = normals[0], uniforms[0]
+            x = rngs[0].standard_normal(n_init + c * (nn + csi))
+            y = rngs[0].random(m_init + c * nu)
             return (x[:n_init], y[:m_init]), (
                 x[n_init:].reshape(c, nn + csi),
                 y[m_init:].reshape(c, nu),
             )
-        init = (np.stack([x[:n_init] for x in normals]), np.stack([y[:m_init] for y in uniforms]))
+        # Each env fills its own row (the same numbers as a single env draws), and the
+        # chunk is a cycle-major view of the rows: no stacking copies.
+        n_env = len(rngs)
+        normals = np.empty((n_env, n_init + c * (nn + csi)))
+        uniforms = np.empty((n_env, m_init + c * nu))
+        for r, xs, ys in zip(rngs, normals, uniforms, strict=True):
+            r.standard_normal(out=xs)
+            r.random(out=ys)
+        init = (normals[:, :n_init], uniforms[:, :m_init])
         chunk = (
-            np.stack([x[n_init:].reshape(c, nn + csi) for x in normals], axis=1),
-            np.stack([y[m_init:].reshape(c, nu) for y in uniforms], axis=1),
+            normals[:, n_init:].reshape(n_env, c, nn + csi).transpose(1, 0, 2),
+            uniforms[:, m_init:].reshape(n_env, c, nu).transpose(1, 0, 2),
         )
         return init, chunk
 
@@ -453,7 +562,10 @@ class _Core:
         if self.scenario.csi_noise_std_db > 0:
             seen_db = seen_db + self.scenario.csi_noise_std_db * normals[..., nn:]
         chan = np.zeros(gains.shape, dtype=np.float32)
-        chan[1:] = np.clip((seen_db - self.center_db) / GAIN_SPAN_DB, -1.0, 1.0)
+        seen = np.subtract(seen_db, self.center_db, out=seen_db)
+        np.divide(seen, GAIN_SPAN_DB, out=seen)
+        np.maximum(seen, -1.0, out=seen)
+        np.minimum(seen, 1.0, out=chan[1:])  # clip to [-1, 1], rounded to float32
         self._chan_obs = chan
         if self._full_obs:
             obs = np.empty((n + 1, *self._obs_template.shape), dtype=np.float32)
@@ -478,44 +590,13 @@ class _Core:
 
     # -- one cycle ---------------------------------------------------------------------
     def step(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray | float, dict]:
-        """One SC³ cycle for a clipped float64 action; returns ``(obs, reward, info)``."""
-        k = self.k
+        """One SC³ cycle for a checked action (:func:`_check_action`); returns ``(obs,
+        reward, info)``. The batch path: :meth:`single_step` is its twin for one env (the
+        same operations element for element, hence the same bits)."""
         row = self._row
         snr = self._snr[row]
         if self._fast:
-            # Closed form, per-loop CPU: a fused transcription of bandwidth_map (the same
-            # operation sequence, so bitwise equal), rate_bps and optimal_times over flat
-            # UL|DL arrays (checked against them in the tests).
-            x = np.multiply(a if self._bw_only else a[..., : 2 * k], self._kvec)
-            np.exp(x, out=x)
-            u = x[..., :k]
-            v = x[..., k:]
-            bw = np.empty(self._shape_2k)
-            b_u = bw[..., :k]
-            b_d = bw[..., k:]
-            den = np.add.reduce(u, axis=-1, keepdims=True) if self.batch else np.add.reduce(u)
-            np.divide(u, den, out=b_u)  # loop shares w = softmax(KAPPA_SHARE a_share)
-            np.multiply(b_u, self._bandwidth, out=b_u)
-            np.divide(b_u, np.add(v, self._ones), out=b_u)  # B_u = B w phi
-            np.multiply(b_u, v, out=b_d)  # B_d = B w (1 - phi) = B_u e^(-KAPPA_UL a_ul)
-            # R ln2 = B ln(1 + c/B) (eq. (4)); inv = [1/(rho R_u), 1/R_d].
-            y = np.divide(snr, bw)
-            np.log1p(y, out=y)
-            np.multiply(y, bw, out=y)
-            inv = np.divide(self._inv_weight, y, out=y)
-            inv_u = inv[..., :k]
-            inv_d = inv[..., k:]
-            # G = 1/(rho R_u) + 1/R_d + alpha/(rho f), D* = T/G, t_u* = D*/(rho R_u),
-            # t_d* = D*/R_d, t_c* = D* alpha/(rho f) (Theorem 1, eqs. (16)-(17)).
-            g = np.add(inv_u, inv_d)
-            np.add(g, self._comp, out=g)
-            d = np.divide(self._cycle, g, out=g)
-            t_u = np.multiply(inv_u, d)
-            t_c = np.multiply(self._comp, d)
-            t_d = np.multiply(inv_d, d)
-            cpu = self._cpu.copy()
-            bits_ul = np.multiply(self._inv_rho, d)
-            bits_dl = d  # closed form: t_d R_d = D exactly
+            b_u, b_d, cpu, t_u, t_c, t_d, bits_ul, bits_dl, d = self._fast_cycle(a, snr)
         else:
             b_u, b_d, cpu, t_u, t_c, t_d, bits_ul, bits_dl, d = self._general_cycle(a, snr)
         excess = self.cost.step(d)
@@ -538,19 +619,185 @@ class _Core:
         if self.cost.info:
             info.update(self.cost.info)
         self.last_info = info
-        # Next cycle (a new channel chunk when this one is used up).
+        if self.batch:
+            reward = np.add.reduce(excess, -1) * self._neg_inv_k
+        elif self._py_sum:
+            reward = _np_sum(excess.tolist()) * self._neg_inv_k
+        else:
+            reward = float(np.add.reduce(excess)) * self._neg_inv_k
+        self._advance(row)
+        return self._observe(self._row), reward, info
+
+    def _advance(self, row: int) -> None:
+        """Next cycle (a new channel chunk when this one is used up)."""
         self.t += 1
         row += 1
         if row > self.chunk_cycles:
             self._start_chunk(self._gains[-1])
             row = 1
         self._row = row
-        obs = self._obs_rows[row].copy() if self._full_obs else self._observe(row)
-        return obs, np.add.reduce(excess, -1) * self._neg_inv_k, info
+
+    def _fast_cycle(self, a: np.ndarray, snr: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Closed form, per-loop CPU: a fused transcription of bandwidth_map (the same
+        operation sequence, so bitwise equal), rate_bps and optimal_times over flat UL|DL
+        arrays (checked against them in the tests)."""
+        k = self.k
+        x, u, v = self._x, self._u, self._v
+        np.multiply(a, self._kvec, x)
+        np.exp(x, x)
+        bw = np.empty(self._shape_2k)
+        b_u = bw[..., :k]
+        b_d = bw[..., k:]
+        if self.batch:
+            den = np.add.reduce(u, axis=-1, keepdims=True)
+        elif self._py_sum:
+            den = _np_sum(u.tolist())
+        else:
+            den = np.add.reduce(u)
+        np.divide(u, den, b_u)  # loop shares w = softmax(KAPPA_SHARE a_share)
+        np.multiply(b_u, self._bandwidth, b_u)
+        np.divide(b_u, np.add(v, self._ones, self._one_plus_v), b_u)  # B_u = B w phi
+        np.multiply(b_u, v, b_d)  # B_d = B w (1 - phi) = B_u e^(-KAPPA_UL a_ul)
+        # R ln2 = B ln(1 + c/B) (eq. (4)); inv = [1/(rho R_u), 1/R_d].
+        y = np.divide(snr, bw, self._y)
+        np.log1p(y, y)
+        np.multiply(y, bw, y)
+        np.divide(self._inv_weight, y, self._inv)
+        inv_u, inv_d = self._inv_u, self._inv_d
+        # G = 1/(rho R_u) + 1/R_d + alpha/(rho f), D* = T/G, t_u* = D*/(rho R_u),
+        # t_d* = D*/R_d, t_c* = D* alpha/(rho f) (Theorem 1, eqs. (16)-(17)).
+        g = np.add(inv_u, inv_d, self._g)
+        np.add(g, self._comp, g)
+        d = np.divide(self._cycle, g)
+        t_u = np.multiply(inv_u, d)
+        t_c = np.multiply(self._comp, d)
+        t_d = np.multiply(inv_d, d)
+        bits_ul = np.multiply(self._inv_rho, d)
+        return b_u, b_d, self._cpu.copy(), t_u, t_c, t_d, bits_ul, d, d  # bits_dl = D
+
+    def single_step(self) -> Any:
+        """The step of one env as a closure over this core's arrays (no attribute look-ups
+        on the hot path): ``f(action) -> (obs, reward, terminated, truncated, info)``,
+        the action unchecked. The same operations as :meth:`step` (closed form, per-loop
+        CPU, stationary cost inlined); other configurations go through :meth:`step`."""
+        if self.batch:
+            raise ValueError("single_step is for a core without batch dims")
+        shape = self.action_shape
+        if not (self._fast and self._inline_cost and self._py_sum and self._full_obs):
+
+            def generic(action: Any) -> tuple[np.ndarray, float, bool, bool, dict]:
+                obs, reward, info = self.step(_check_action(action, shape))
+                return obs, float(reward), False, self.t >= self.horizon, info
+
+            return generic
+
+        core = self
+        k = self.k
+        ndarray, float_dtypes, np_array, float64 = np.ndarray, _FLOAT_DTYPES, np.array, np.float64
+        multiply, divide, add, exp, log1p = np.multiply, np.divide, np.add, np.exp, np.log1p
+        subtract, minimum, maximum, expm1, greater = (
+            np.subtract,
+            np.minimum,
+            np.maximum,
+            np.expm1,
+            np.greater,
+        )
+        empty, np_sum = np.empty, _np_sum
+        x, u, v, one_plus_v, y, inv, inv_u, inv_d, g = (
+            self._x,
+            self._u,
+            self._v,
+            self._one_plus_v,
+            self._y,
+            self._inv,
+            self._inv_u,
+            self._inv_d,
+            self._g,
+        )
+        kvec, bandwidth, ones = self._kvec, self._bandwidth, self._ones
+        inv_weight = self._inv_weight
+        comp, cycle, inv_rho, cpu = self._comp, self._cycle, self._inv_rho, self._cpu
+        floor, log2_det_a, neg_inv_k = self._floor, self._log2_det_a, self._neg_inv_k
+        cost = self.cost
+        c_a, c_coef, c_zmax, c_invp, c_scale = (
+            cost._a,
+            cost._coef,
+            cost._z_max,
+            cost._inv_penalty,
+            cost._scale,
+        )
+        horizon, chunk = self.horizon, self.chunk_cycles
+        shape_2k = self._shape_2k
+
+        def step(action: Any) -> tuple[np.ndarray, float, bool, bool, dict]:
+            # _check_action, inlined.
+            if type(action) is ndarray and action.dtype in float_dtypes:
+                a = action
+            else:
+                a = np_array(action, dtype=float64)
+            if a.shape != shape:
+                raise ValueError(f"action must have shape {shape}, got {a.shape}")
+            vals = a.tolist()
+            total = sum(vals)
+            if not (total == total and min(vals) >= -1.0 and max(vals) <= 1.0):
+                a = _clipped(a)
+            row = core._row
+            # _fast_cycle, inlined.
+            multiply(a, kvec, x)
+            exp(x, x)
+            bw = empty(shape_2k)
+            b_u = bw[:k]
+            b_d = bw[k:]
+            divide(u, np_sum(u.tolist()), b_u)
+            multiply(b_u, bandwidth, b_u)
+            divide(b_u, add(v, ones, one_plus_v), b_u)
+            multiply(b_u, v, b_d)
+            divide(core._snr[row], bw, y)
+            log1p(y, y)
+            multiply(y, bw, y)
+            divide(inv_weight, y, inv)
+            add(inv_u, inv_d, g)
+            add(g, comp, g)
+            d = divide(cycle, g)
+            # StationaryCost.step, inlined.
+            z = subtract(d, c_a)
+            multiply(z, c_coef, z)
+            minimum(z, c_zmax, out=z)
+            expm1(z, z)
+            maximum(z, c_invp, out=z)
+            excess = divide(c_scale, z, z)
+            info = {
+                "gain_ul": core._gains_ul[row],
+                "gain_dl": core._gains_dl[row],
+                "bandwidth_ul_hz": b_u,
+                "bandwidth_dl_hz": b_d,
+                "cpu_hz": cpu.copy(),
+                "time_ul_s": multiply(inv_u, d),
+                "time_comp_s": multiply(comp, d),
+                "time_dl_s": multiply(inv_d, d),
+                "task_bits": d,
+                "lqr_cost": add(excess, floor),
+                "stable": greater(d, log2_det_a),
+                "excess_cost": excess,
+                "bits_ul": multiply(inv_rho, d),
+                "bits_dl": d,
+            }
+            core.last_info = info
+            t = core.t = core.t + 1
+            row += 1
+            if row > chunk:
+                core._start_chunk(core._gains[-1])
+                row = 1
+            core._row = row
+            reward = np_sum(excess.tolist()) * neg_inv_k
+            return core._obs_rows[row].copy(), reward, False, t >= horizon, info
+
+        return step
 
     def _general_cycle(self, a: np.ndarray, snr: np.ndarray) -> tuple[np.ndarray, ...]:
         """Shared CPU and/or action-given times, with the reference functions."""
         k, c, sl = self.k, self.consts, self.slices
+        a = np.asarray(a, dtype=np.float64)
         b_u, b_d = bandwidth_map(a[..., sl["share"]], a[..., sl["ul"]], c.bandwidth_hz)
         if self.cpu_shared:
             cpu = c.cpu_pool_hz * softmax(KAPPA_CPU * a[..., sl["cpu"]])
@@ -746,8 +993,17 @@ class MultiLoopEnv(gym.Env[np.ndarray, np.ndarray]):
         self._core = _Core(self._base_scenario, (), self.gain_center_db)
         self.action_space = spaces.Box(-1.0, 1.0, self._core.action_shape, dtype=np.float32)
         self.observation_space = spaces.Box(-1.0, 1.0, (self._core.n_obs,), dtype=np.float32)
-        self._action_shape = self._core.action_shape
-        self._horizon = self._core.horizon
+        self._step = self._core.single_step()
+
+    def __getstate__(self) -> dict[str, Any]:
+        # The step closure is rebuilt on the copy's own core (copy.deepcopy, pickle).
+        state = self.__dict__.copy()
+        state.pop("_step", None)
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._step = self._core.single_step()
 
     # -- public views --------------------------------------------------------------------
     @property
@@ -811,17 +1067,15 @@ class MultiLoopEnv(gym.Env[np.ndarray, np.ndarray]):
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
-        self._core = _core_for_options(
-            self._core, self._base_scenario, options, (), self.gain_center_db
-        )
-        self._horizon = self._core.horizon
-        obs = self._core.begin([self.np_random])
+        core = _core_for_options(self._core, self._base_scenario, options, (), self.gain_center_db)
+        if core is not self._core:
+            self._core = core
+            self._step = core.single_step()
+        obs = core.begin([self.np_random])
         return obs, {}
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        a = _check_action(action, self._action_shape)
-        obs, reward, info = self._core.step(a)
-        return obs, float(reward), False, self._core.t >= self._horizon, info
+        return self._step(action)
 
     def render(self) -> str | np.ndarray | None:
         if self.render_mode is None:

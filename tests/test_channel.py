@@ -218,3 +218,24 @@ def test_bad_params_raise() -> None:
     with pytest.raises(ValueError, match="block_cycles"):
         _params(block_cycles=0)
     assert math.isfinite(_params().rician_k)
+
+
+@pytest.mark.parametrize("complex_drive", [False, True])
+@pytest.mark.parametrize("shape", [(201, 2, 4), (30, 5, 2, 3), (9, 1, 1)])
+def test_ar1_lfilter_equals_the_loop_bitwise(shape: tuple, complex_drive: bool) -> None:
+    rng = np.random.default_rng(len(shape))
+
+    def draw(s):
+        x = rng.standard_normal(s)
+        return x + 1j * rng.standard_normal(s) if complex_drive else x
+
+    x0, drive = draw(shape[1:]), draw(shape)
+    coef = rng.uniform(0.3, 1.0, shape[-1])
+    coef[-1] = coef[0]  # shared coefficients group together
+    fast = ch._ar1(x0, coef, drive.copy())  # small: through lfilter
+    if complex_drive:
+        ref = drive.copy()
+        ch._ar1_loop(x0.view(np.float64), np.repeat(coef, 2), ref.view(np.float64))
+    else:
+        ref = ch._ar1_loop(x0, np.broadcast_to(coef, x0.shape), drive.copy())
+    np.testing.assert_array_equal(fast, ref)

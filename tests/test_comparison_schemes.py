@@ -241,8 +241,9 @@ def test_sum_rate_feasible_and_structured(loop, d0, weight_ul, weight_dl):
     a = sum_rate_allocation(loop, d0_bits=d0, weight_ul=weight_ul, weight_dl=weight_dl)
     assert a.feasible, a.violations
     rho = loop.rho
-    # Disparity bound.
-    assert abs(rho * a.bits_ul - a.bits_dl) <= d0 * (1 + 1e-9) + 1e-9
+    # Disparity bound (up to the rounding of a difference of two ~bits-sized numbers).
+    rounding = 1e-12 * max(rho * a.bits_ul, a.bits_dl) + 1e-9
+    assert abs(rho * a.bits_ul - a.bits_dl) <= d0 * (1 + 1e-9) + rounding
     # Rates: D_u <= t_u R_u and D_d <= t_d R_d; the computing slot fits D_u.
     c_u, c_d = loop_snr_coefficients(loop)
     assert a.bits_ul <= a.time_ul_s * float(rate_bps(a.bandwidth_ul_hz, c_u)) * (1 + 1e-12)
@@ -252,7 +253,9 @@ def test_sum_rate_feasible_and_structured(loop, d0, weight_ul, weight_dl):
     # The optimum sits at an LP vertex on the time line: a tight disparity bound or an
     # empty link, and (when anything is sent) a full cycle.
     on_vertex = (
-        abs(abs(rho * a.bits_ul - a.bits_dl) - d0) <= 1e-8 * d0 or a.bits_ul == 0 or a.bits_dl == 0
+        abs(abs(rho * a.bits_ul - a.bits_dl) - d0) <= 1e-8 * d0 + rounding
+        or a.bits_ul == 0
+        or a.bits_dl == 0
     )
     assert on_vertex
     if a.bits_ul > 0 or a.bits_dl > 0:

@@ -390,3 +390,49 @@ def test_cost_model_seam() -> None:
     finally:
         del COST_MODES["test_constant"]
     assert issubclass(StationaryCost, CostModel)
+
+
+def test_actions_not_mutated_and_any_array_like_accepted() -> None:
+    env = gym.make(ENV_ID)
+    a = np.array([3.0, -7, 0.25, 1.5, -2, 0, 0.5, -0.75], dtype=np.float32)  # float16-exact
+    keep = a.copy()
+    ref = None
+    for action in (a, a.astype(np.float64), a.tolist(), a.astype(np.float16)):
+        env.reset(seed=0)
+        info = env.step(action)[4]
+        np.testing.assert_array_equal(a, keep)
+        if ref is None:
+            ref = info
+        for key in ("bandwidth_ul_hz", "task_bits", "excess_cost"):
+            np.testing.assert_array_equal(info[key], ref[key], err_msg=key)
+
+
+@pytest.mark.parametrize("kw", [{}, {"cost_mode": "dynamic"}, {"cpu_mode": "shared"}])
+def test_copies_step_like_the_original(kw: dict) -> None:
+    import copy
+    import pickle
+
+    env = gym.make(ENV_ID, **kw).unwrapped
+    env.reset(seed=1)
+    actions = np.random.default_rng(0).uniform(-1, 1, (12, *env.action_space.shape))
+    env.step(actions[0].astype(np.float32))
+    copies = [copy.deepcopy(env), pickle.loads(pickle.dumps(env))]
+    for a in actions[1:].astype(np.float32):
+        obs, reward, _, _, info = env.step(a)
+        for other in copies:
+            obs_c, reward_c, _, _, info_c = other.step(a)
+            np.testing.assert_array_equal(obs_c, obs)
+            assert reward_c == reward
+            for key in info:
+                np.testing.assert_array_equal(info_c[key], info[key], err_msg=key)
+    assert env.cycle == copies[0].cycle == copies[1].cycle == 12
+
+
+@pytest.mark.parametrize("n", [1, 2, 4, 7, 8, 9, 16, 17, 100, 129, 300])
+def test_python_sum_is_numpys_pairwise_sum(n: int) -> None:
+    from sc3env.env import _np_sum, _np_sum_agrees
+
+    assert _np_sum_agrees(n)
+    x = np.random.default_rng(n).standard_normal((20, n)) * 1e3
+    for row, ref in zip(x, np.add.reduce(x, axis=-1), strict=True):
+        assert _np_sum(row.tolist()) == ref
