@@ -800,6 +800,8 @@ def _penalty_task_bits(prob: JointProblem) -> np.ndarray:
 # --------------------------------------------------------------------------------------
 MAX_SUBSETS = 256
 """Branch and bound explores at most this many served sets per cell (see solve_joint)."""
+BB_BATCH = 32
+"""Served sets that branch and bound solves together in one batched Newton call."""
 
 
 def _split_point(prob: JointProblem, served: np.ndarray, w: np.ndarray, y: np.ndarray | None):
@@ -1041,38 +1043,55 @@ def _branch_and_bound(
         root_bound = base[cell] + dc[flip].sum()
         sub = _repeat_cells(prob, np.array([cell]))
         sub_req = None if req is None else req[np.array([cell])]
+        b_cell = float(prob.bandwidth_hz[cell]) * (1.0 + 1e-9)
         # Heap of (bound, last index in `order`, indices of T).
         heap: list[tuple[float, int, tuple[int, ...]]] = [(root_bound, -1, ())]
-        tried = 0
+        tried = popped = 0
         next_bound = np.inf
-        while heap:
-            bound, last, chosen = heapq.heappop(heap)
-            if bound >= best[cell] - 1e-12 * abs(best[cell]):
-                next_bound = bound
-                break
-            if tried >= MAX_SUBSETS:
-                next_bound = bound
-                break
-            if last + 1 < m:
-                heapq.heappush(heap, (bound + w[last + 1], last + 1, (*chosen, last + 1)))
-                if last >= 0:
-                    swapped = (*chosen[:-1], last + 1)
-                    heapq.heappush(heap, (bound - w[last] + w[last + 1], last + 1, swapped))
-            dropped = flip.copy()
-            dropped[order[list(chosen)]] ^= True
-            cand = allowed[cell] & ~dropped
-            if np.array_equal(cand, served[cell]) or not np.any(cand):
+        while heap and not np.isfinite(next_bound):
+            # Pop up to BB_BATCH sets below the incumbent and solve them in one batched
+            # call; the proof is unchanged (the heap's least bound vs the incumbent).
+            batch: list[np.ndarray] = []
+            while heap and len(batch) < BB_BATCH:
+                bound, last, chosen = heap[0]
+                if (
+                    bound >= best[cell] - 1e-12 * abs(best[cell])
+                    or tried >= MAX_SUBSETS
+                    or popped >= 64 * MAX_SUBSETS
+                ):
+                    next_bound = bound
+                    break
+                heapq.heappop(heap)
+                if last + 1 < m:
+                    heapq.heappush(heap, (bound + w[last + 1], last + 1, (*chosen, last + 1)))
+                    if last >= 0:
+                        swapped = (*chosen[:-1], last + 1)
+                        heapq.heappush(heap, (bound - w[last] + w[last + 1], last + 1, swapped))
+                dropped = flip.copy()
+                dropped[order[list(chosen)]] ^= True
+                cand = allowed[cell] & ~dropped
+                if np.array_equal(cand, served[cell]) or not np.any(cand):
+                    continue
+                # An optimum serves only loops that beat their penalty, so its served set
+                # fits: a set whose requirements exceed the cell needs no solve.
+                popped += 1
+                if sub_req is not None and sub_req.w[0][cand].sum() >= b_cell:
+                    continue
+                tried += 1
+                batch.append(cand)
+            if not batch:
                 continue
-            tried += 1
-            xc, nuc, itc = _solve_served(sub, cand[None], sub_req)
+            cands = np.array(batch)
+            rows = np.zeros(len(batch), dtype=int)
+            big = _repeat_cells(sub, rows)
+            xc, nuc, itc = _solve_served(big, cands, None if sub_req is None else sub_req[rows])
             it += itc
-            cost, _ = _objective(sub, xc, cand[None])
-            if not np.all(np.isfinite(cost)):
-                continue
-            val = cost.sum()
-            if val < best[cell]:
-                best[cell] = val
-                x[cell], nu[cell], served[cell] = xc[0], nuc[0], cand
+            cost, _ = _objective(big, xc, cands)
+            val = np.where(np.all(np.isfinite(cost), axis=1), cost.sum(axis=1), np.inf)
+            i = int(np.argmin(val))
+            if val[i] < best[cell]:
+                best[cell] = val[i]
+                x[cell], nu[cell], served[cell] = xc[i], nuc[i], cands[i]
         if np.isfinite(next_bound):
             gap[cell] = max(0.0, best[cell] - next_bound)
     return x, nu, served, gap, it
