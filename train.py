@@ -26,7 +26,12 @@ count (and its VecNormalize statistics, eval history and, if saved, SAC replay b
 to ``N``, using the checkpoint's algorithm, env kwargs and hyperparameters; ``--hyper``
 overrides on resume change them for the rest of the run (a fine-tuning stage: e.g.
 ``--hyper reward_transform=none --hyper learning_rate=lin_1e-4``; a new training reward
-restarts the reward-scale statistics; ``policy_kwargs`` cannot change).
+restarts the reward-scale statistics; ``policy_kwargs`` and ``structure`` cannot change).
+
+``--structure requirement`` (the default for PPO in stationary mode, from the hyperparameter
+file) trains through :mod:`agents.structured`: each loop first gets the bandwidth it needs
+to beat its penalty, computed from the observed gains, and the policy splits the rest; it is
+recorded in ``config.json`` and restored by :func:`agents.load_agent`.
 """
 
 from __future__ import annotations
@@ -71,6 +76,10 @@ class Args:
     """hyperparameter overrides ``key=value`` (repeatable; YAML values; dotted = nested)"""
     hyperparams_file: str = ""
     """hyperparameter YAML (empty: ``agents/hyperparams.yaml``)"""
+    structure: str = ""
+    """action structure: ``none`` or ``requirement`` (per-loop bandwidth floors from the
+    observed gains, ``agents/structured.py``); empty: the hyperparameter file's
+    ``structure`` (the same as ``--hyper structure=...``)"""
     timesteps: int = 100_000
     """total environment steps of the run (with --resume: the total including the
     checkpoint's)"""
@@ -216,6 +225,10 @@ def validate(args: Args) -> None:
         raise ValueError("--baselines must include JointOptimal (the gap's reference)")
     parse_pairs(args.env, "env")
     parse_pairs(args.hyper, "hyper")
+    from agents.structured import STRUCTURES
+
+    if args.structure and args.structure not in STRUCTURES:
+        raise ValueError(f"--structure must be one of {STRUCTURES}, got {args.structure!r}")
 
 
 # -- the run -------------------------------------------------------------------------------
@@ -291,7 +304,15 @@ def main(argv: list[str] | None = None) -> int:
         algo = str(previous["algo"])
         env_kwargs = dict(previous["env_kwargs"])
         overrides = parse_pairs(args.hyper, "hyper")
+        if args.structure:
+            overrides["structure"] = args.structure
         hyper = apply_overrides(dict(previous["hyperparams"]), overrides)
+        before = previous["hyperparams"]
+        for key in ("structure", "structure_kwargs"):
+            if key in overrides and hyper.get(key) != before.get(key):
+                raise ValueError(
+                    f"--resume: {key} cannot change (the policy's spaces depend on it)"
+                )
         seed = int(previous["seed"])
     else:
         overrides = {}
@@ -308,7 +329,14 @@ def main(argv: list[str] | None = None) -> int:
             **({"path": args.hyperparams_file} if args.hyperparams_file else {}),
         )
         hyper = apply_overrides(hyper, parse_pairs(args.hyper, "hyper"))
+        if args.structure:
+            hyper["structure"] = args.structure
         seed = args.seed
+    if hyper.get("structure", "none") not in ("none", None, ""):
+        from agents.structured import resolve_structure_kwargs
+
+        # Resolved into config.json: the agent keeps its map if the defaults change.
+        hyper["structure_kwargs"] = resolve_structure_kwargs(hyper.get("structure_kwargs"))
     n_envs = args.n_envs or int(hyper.get("n_envs", 1))
     hyper["n_envs"] = n_envs
     reward_transform = str(hyper.get("reward_transform", "none"))
@@ -343,6 +371,8 @@ def main(argv: list[str] | None = None) -> int:
         subprocess=args.vec_env == "subproc" and n_envs > 1,
         normalize=None,
         reward_transform=reward_transform,
+        structure=hyper.get("structure"),
+        structure_kwargs=hyper.get("structure_kwargs"),
     )
     norm = dict(hyper.get("normalize") or {}) or None
     if norm is not None and "gamma" in hyper:

@@ -1,7 +1,8 @@
 """Learning schedulers: stable-baselines3 algorithms, their hyperparameters, save and load.
 
 ``agents.trained/`` holds the shipped agents (``load_agent("agents/trained/<name>")``);
-``agents.callbacks`` the held-out evaluation that ``train.py`` runs while training.
+``agents.callbacks`` the held-out evaluation that ``train.py`` runs while training;
+``agents.structured`` the requirement-aware action structure (hyperparameter ``structure``).
 """
 
 from agents.factory import (
@@ -16,12 +17,18 @@ from agents.factory import (
     make_model,
     make_vec_env,
     save_agent,
+    structure_of,
 )
+from agents.structured import STRUCTURES, RequirementMap, RequirementVecEnv, RequirementWrapper
 
 __all__ = [
     "ALGOS",
     "ENV_ID",
     "REWARD_TRANSFORMS",
+    "STRUCTURES",
+    "RequirementMap",
+    "RequirementVecEnv",
+    "RequirementWrapper",
     "RewardTransform",
     "TrainedAgent",
     "apply_overrides",
@@ -30,4 +37,5 @@ __all__ = [
     "make_model",
     "make_vec_env",
     "save_agent",
+    "structure_of",
 ]

@@ -9,6 +9,11 @@ A saved agent is a folder with ``model.zip``, ``vecnormalize.pkl`` (when normali
 and ``config.json`` (everything needed to rebuild the env and repeat the run). Loading it
 gives a :class:`TrainedAgent` whose ``predict`` has the same signature as the schemes', so
 evaluation treats agents and schemes alike.
+
+The run key ``structure: requirement`` (:mod:`agents.structured`) puts a requirement-aware
+action map (and observation features) between the policy and the env, in training
+(:func:`make_vec_env`) and in :meth:`TrainedAgent.predict` (rebuilt from ``config.json``), so a
+loaded agent still takes the env's observation and returns a raw env action.
 """
 
 from __future__ import annotations
@@ -18,7 +23,7 @@ import json
 import os
 import tempfile
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +38,12 @@ from stable_baselines3.common.utils import LinearSchedule
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecNormalize
 
 import sc3env  # noqa: F401  (registers the env ids)
+from agents.structured import (
+    RequirementMap,
+    RequirementVecEnv,
+    resolve_structure_kwargs,
+    structure_map,
+)
 
 __all__ = [
     "ALGOS",
@@ -48,6 +59,7 @@ __all__ = [
     "make_vec_env",
     "resolve_algo_kwargs",
     "save_agent",
+    "structure_of",
 ]
 
 ENV_ID = "sc3env/MultiLoop-v0"
@@ -56,7 +68,7 @@ HYPERPARAMS_PATH = Path(__file__).with_name("hyperparams.yaml")
 _UMASK = os.umask(0)
 os.umask(_UMASK)
 # Keys of a hyperparameter entry that configure the run rather than the algorithm.
-RUN_KEYS = ("n_envs", "normalize", "policy", "reward_transform")
+RUN_KEYS = ("n_envs", "normalize", "policy", "reward_transform", "structure", "structure_kwargs")
 REWARD_TRANSFORMS = ("none", "log", "sqrt")
 """Training-reward transforms (:class:`RewardTransform`); evaluation always uses the env's."""
 ACTIVATIONS: dict[str, type[torch.nn.Module]] = {
@@ -166,10 +178,14 @@ def make_vec_env(
     normalize: dict[str, Any] | None = None,
     training: bool = True,
     reward_transform: str = "none",
+    structure: str | None = None,
+    structure_kwargs: dict[str, Any] | None = None,
 ) -> VecEnv:
     """``n_envs`` copies of the env (env ``i`` seeded ``seed + i``), optionally in worker
     processes, optionally wrapped in ``VecNormalize``; ``reward_transform`` see
-    :class:`RewardTransform`."""
+    :class:`RewardTransform`; ``structure`` (``"requirement"``) puts the requirement map of
+    :mod:`agents.structured` between the policy and the envs (batched, below the
+    normalization)."""
     if n_envs < 1:
         raise ValueError(f"n_envs must be >= 1, got {n_envs}")
     if reward_transform not in REWARD_TRANSFORMS:
@@ -179,6 +195,9 @@ def make_vec_env(
     fns = [_env_factory(env_kwargs, seed, i, reward_transform) for i in range(n_envs)]
     venv: VecEnv = SubprocVecEnv(fns, start_method="fork") if subprocess else DummyVecEnv(fns)
     venv.seed(seed)
+    rmap = structure_map(structure, env_kwargs, structure_kwargs)
+    if rmap is not None:
+        venv = RequirementVecEnv(venv, rmap)
     if normalize:
         venv = VecNormalize(venv, training=training, **normalize)
     return venv
@@ -269,10 +288,25 @@ def save_agent(
     return folder
 
 
+def structure_of(config: dict[str, Any]) -> RequirementMap | None:
+    """The action/observation structure a run's ``config.json`` names (``hyperparams``
+    ``structure`` / ``structure_kwargs``; absent: none)."""
+    hyper = config.get("hyperparams") or {}
+    return structure_map(
+        hyper.get("structure"), dict(config.get("env_kwargs", {})), hyper.get("structure_kwargs")
+    )
+
+
 @dataclass
 class TrainedAgent:
     """A loaded agent with the schemes' ``predict`` interface (observations are normalized
-    with the statistics saved at training time)."""
+    with the statistics saved at training time).
+
+    With a ``structure`` (:mod:`agents.structured`, rebuilt from ``config`` when not given)
+    ``predict`` takes the env's raw observation, adds the structure's features, and maps the
+    policy's action through the structure to the raw env action: the agent runs on the
+    plain env.
+    """
 
     model: BaseAlgorithm
     config: dict[str, Any]
@@ -280,11 +314,41 @@ class TrainedAgent:
     clip_obs: float = 10.0
     epsilon: float = 1e-8
     name: str = "agent"
+    structure: RequirementMap | None = None
     privileged = False
+
+    def __post_init__(self) -> None:
+        if self.structure is None:
+            self.structure = structure_of(self.config)
 
     @property
     def env_kwargs(self) -> dict[str, Any]:
         return dict(self.config.get("env_kwargs", {}))
+
+    def for_env(self, env: gym.Env) -> TrainedAgent:
+        """This agent with its structure sized for ``env``'s static scenario (the cell
+        bandwidth and loop configurations it is deployed in; never the channel state); the
+        policy is unchanged. Without a structure, the agent itself."""
+        if self.structure is None:
+            return self
+        hyper = self.config.get("hyperparams") or {}
+        rmap = RequirementMap.from_env(
+            env, **resolve_structure_kwargs(hyper.get("structure_kwargs"))
+        )
+        if (rmap.k, rmap.n_obs) != (self.structure.k, self.structure.n_obs):
+            raise ValueError(
+                f"env has {rmap.k} loops and {rmap.n_obs} observations; the agent was trained "
+                f"on {self.structure.k} and {self.structure.n_obs}"
+            )
+        return replace(self, structure=rmap)
+
+    @property
+    def observation_shape(self) -> tuple[int, ...]:
+        """Shape of the observation ``predict`` takes: the env's (a structure appends its
+        features itself, so the policy's own space is larger)."""
+        if self.structure is None:
+            return tuple(self.model.observation_space.shape)
+        return (self.structure.n_obs,)
 
     def normalize(self, observation: np.ndarray) -> np.ndarray:
         if self.obs_rms is None:
@@ -301,12 +365,25 @@ class TrainedAgent:
         episode_start: np.ndarray | None = None,
         deterministic: bool = True,
     ) -> tuple[np.ndarray, Any]:
-        return self.model.predict(
-            self.normalize(observation),
+        if self.structure is None:
+            return self.model.predict(
+                self.normalize(observation),
+                state=state,
+                episode_start=episode_start,
+                deterministic=deterministic,
+            )
+        raw = np.asarray(observation)
+        plan = self.structure.plan(raw)
+        action, state = self.model.predict(
+            self.normalize(self.structure.observe(plan)),
             state=state,
             episode_start=episode_start,
             deterministic=deterministic,
         )
+        env_action = self.structure.env_action(
+            plan, np.asarray(action).reshape(plan.obs.shape[0], -1)
+        )
+        return (env_action[0] if raw.ndim == 1 else env_action), state
 
 
 def load_agent(folder: str | Path) -> TrainedAgent:
@@ -328,7 +405,7 @@ def load_agent(folder: str | Path) -> TrainedAgent:
         obs_rms = vn.obs_rms if vn.norm_obs else None
         clip = float(vn.clip_obs)
         eps = float(vn.epsilon)
-    return TrainedAgent(
+    agent = TrainedAgent(
         model=model,
         config=config,
         obs_rms=obs_rms,
@@ -336,3 +413,4 @@ def load_agent(folder: str | Path) -> TrainedAgent:
         epsilon=eps,
         name=str(config.get("run_name", folder.name)),
     )
+    return agent

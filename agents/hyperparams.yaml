@@ -4,9 +4,11 @@
 # key by key.
 #
 # Run keys (not passed to the algorithm): n_envs, normalize (VecNormalize kwargs; its gamma
-# defaults to the algorithm's), policy, reward_transform ("none" | "log", see
-# agents.factory.RewardTransform: stationary mode only). "lin_<x>" for learning_rate /
-# clip_range is a linear schedule from x to 0.
+# defaults to the algorithm's), policy, reward_transform ("none" | "log" | "sqrt", see
+# agents.factory.RewardTransform: stationary mode only), structure ("none" | "requirement":
+# per-loop bandwidth floors computed from the observed gains, the policy splits the rest;
+# agents/structured.py) and structure_kwargs (features, floor_scale, ul_residual, served_rule).
+# "lin_<x>" for learning_rate / clip_range is a linear schedule from x to 0.
 #
 # Problem structure: in stationary mode the channels are exogenous (the action does not
 # influence the future), so each cycle is a contextual bandit: gamma = 0 is exact. In the
@@ -18,6 +20,7 @@ sc3env/MultiLoop-v0:
       normalize: {norm_obs: true, norm_reward: true, clip_obs: 10.0}
       policy: MlpPolicy
       reward_transform: none
+      structure: none
       n_steps: 256
       batch_size: 512
       n_epochs: 10
@@ -31,12 +34,15 @@ sc3env/MultiLoop-v0:
       policy_kwargs: {net_arch: {pi: [128, 128], vf: [128, 128]}, log_std_init: -1.5}
     default:stationary:
       # A contextual bandit: gamma = 0. The log reward transform (same argmax) reached +0.6%
-      # on the eval seeds by 500k steps (env reward: +2.3% at 1M); rare deep-fade cycles
-      # keep the 50-seed gap at ~8% either way (agents/trained/ppo_default_stationary/).
+      # on the eval seeds by 500k steps (env reward: +2.3% at 1M). Without structure, rare
+      # deep-fade cycles (a loop starved below the bandwidth it needs) kept the 50-seed gap
+      # at ~8%; the requirement structure (floors from the observed gains) removes them
+      # (agents/trained/ppo_default_stationary/README.md).
       gamma: 0.0
       gae_lambda: 0.0
       reward_transform: log
       learning_rate: lin_3.0e-4
+      structure: requirement
     default:dynamic:
       # The entropy state carries over but contracts fast (~0.3 per cycle near the optimum):
       # gamma 0.5 with a decaying rate tied myopic JointOptimal (+0.09% on 50 seeds, 1M
@@ -49,6 +55,7 @@ sc3env/MultiLoop-v0:
       normalize: {norm_obs: true, norm_reward: false, clip_obs: 10.0}
       policy: MlpPolicy
       reward_transform: none
+      structure: none
       learning_rate: 1.0e-3
       buffer_size: 300000
       learning_starts: 5000
@@ -69,6 +76,7 @@ sc3env/MultiLoop-v0:
       normalize: {norm_obs: true, norm_reward: false, clip_obs: 10.0}
       policy: MlpPolicy
       reward_transform: none
+      structure: none
       learning_rate: 1.0e-3
       buffer_size: 300000
       learning_starts: 5000
@@ -86,6 +94,7 @@ sc3env/MultiLoop-v0:
       normalize: {norm_obs: true, norm_reward: true, clip_obs: 10.0}
       policy: MlpPolicy
       reward_transform: none
+      structure: none
       n_steps: 16
       learning_rate: 7.0e-4
       gamma: 0.9

@@ -411,13 +411,14 @@ def _policy_factory(job: Job) -> Callable[[Any], Any]:
     agent = _load_agent(str(spec.path))
 
     def make(env: Any) -> Any:
-        want = agent.model.observation_space.shape
+        want = agent.observation_shape
         if env.observation_space.shape != want:
             raise ValueError(
                 f"{spec.name}: observation shape {env.observation_space.shape} of "
                 f"{job.scenario} {job.param}={job.value!r} differs from the agent's {want}"
             )
-        return agent
+        # A structured agent sizes its requirement floors for the cell it runs in.
+        return agent.for_env(env)
 
     return make
 

@@ -129,3 +129,36 @@ def test_resume_continues_the_timestep_count(out: Path) -> None:
     with open(resumed / "evals.csv", newline="") as fh:
         steps = [int(float(r["timesteps"])) for r in csv.DictReader(fh)]
     assert steps[0] == 0 and steps[-1] == 512 and 128 in steps
+
+
+def test_structure_flag_reaches_config_agent_and_resume(out: Path) -> None:
+    with pytest.raises(ValueError, match="--structure"):
+        train.parse_args(["--structure", "bogus"])
+    with pytest.raises(ValueError, match="unknown structure_kwargs"):
+        _run(out, "typo", "--timesteps", "64", "--hyper", "structure_kwargs={floor: 2}")
+    from agents.callbacks import evaluate_policy_cost
+    from agents.structured import RequirementMap
+
+    plain = _run(out, "plain", "--timesteps", "128", "--structure", "none", "--vec-env", "dummy")
+    assert load_agent(plain).structure is None
+    assert load_agent(plain).model.policy.observation_space.shape == (36,)
+    run = _run(
+        out, "structured", "--timesteps", "128", "--seed", "4", "--structure", "requirement",
+        "--vec-env", "dummy", "--checkpoint-freq", "128",
+    )  # fmt: skip
+    config = json.loads((run / "config.json").read_text())
+    assert config["hyperparams"]["structure"] == "requirement"
+    from agents.structured import STRUCTURE_DEFAULTS
+
+    assert config["hyperparams"]["structure_kwargs"] == STRUCTURE_DEFAULTS  # resolved
+    agent = load_agent(run)
+    assert isinstance(agent.structure, RequirementMap)
+    assert agent.model.policy.observation_space.shape == (36 + 9,)
+    assert agent.observation_shape == (36,)
+    cost = evaluate_policy_cost(lambda env: agent, config["env_kwargs"], [9002], 20).cost
+    assert cost == config["results"]["test"]["final_cost"]
+    ckpt = run / "checkpoints" / "ckpt_0000000128"
+    with pytest.raises(ValueError, match="structure cannot change"):
+        _run(out, "bad", "--timesteps", "256", "--resume", str(ckpt), "--structure", "none")
+    resumed = _run(out, "res2", "--timesteps", "256", "--resume", str(ckpt), "--vec-env", "dummy")
+    assert load_agent(resumed).structure is not None

@@ -1,0 +1,427 @@
+"""Requirement-aware action (and observation) structure for the learning schedulers.
+
+Physics-informed, not privileged: everything here is computed from the *observation*
+(the observed, possibly delayed or noisy, channel gains) and the scenario's static loop
+configurations, never from the env's true state (``current_gain_*``).
+
+**Requirement.** From the observed gains ``g`` each loop's SNR coefficients are
+``c = P g / N0`` (:meth:`sc3env.LoopConfig.snr_coefficients_hz`), and the least total
+bandwidth that keeps its excess cost at or below the penalty cap (the cost of an unstable
+loop-cycle) is :func:`baselines.joint.bandwidth_for_task_bits` at the penalty task bits
+``D_P = log2|det A| + n/(2 ln 2) log(1 + 1/unstable_penalty)`` (with the optimal UL/DL split,
+Theorem 1). Below it a loop costs its penalty; above it the cost falls steeply.
+
+**Action map** (:class:`RequirementMap`; the policy's action keeps the env's layout and
+range, ``Box(-1, 1, (2K,))``):
+
+1. *Floors*: a floored loop's floor is ``floor_scale`` times its requirement, the others'
+   is 0; a loop that no bandwidth saves never gets one.
+2. *Rest*: the remaining bandwidth ``S = B - sum floors`` (> 0) is split by the policy,
+   ``W_k = floor_k + S softmax(KAPPA_SHARE a_share)_k``. So each floored loop gets at least
+   its floor whatever the policy does: a deep fade never leaves it unstable by lack of
+   bandwidth, and the policy only learns how to share the slack.
+
+   Which loops are floored (``served_rule``): ``"fit"``: all of them when the requirements
+   fit in the cell (nearly every cycle), otherwise the set that fits and leaves the least
+   penalty unpaid (:meth:`RequirementMap.served_set`). ``"cost"`` (default): of every set
+   of floors that fits, the one whose allocation (floors + slack split by the policy's
+   softmax) has the least cost under the env's stationary bound at the observed gains
+   (:meth:`RequirementMap.estimated_cost`). It is the full set in nearly every cycle, but it
+   can give a loop up in a tight cycle, as the joint optimum does. The observation's served
+   flags are always those of ``"fit"``.
+3. *UL/DL split* of ``W_k``: the exact (P3) optimum (:func:`baselines.p3.solve_p3`, the
+   paper's Theorem 1: it maximizes the task bits for any ``W_k``), optionally moved by the
+   policy: ``logit(phi) = logit(phi*) + ul_residual KAPPA_UL a_ul`` (``ul_residual = 0``:
+   the optimum; ``a_ul`` is ignored).
+
+The result goes through the env's exact inverse map (:func:`sc3env.action.allocation_to_action`,
+what ``env.unwrapped.allocation_to_action`` calls), so the wrapped policy still emits a raw env
+action and a loaded agent runs on the plain env.
+
+**Observation features** (``features=True``): appended to the env's observation,
+``[obs, r_k - 1 (K), served_k (K, +-1), 2 S/B - 1]`` with ``r_k = min(req_k / B, 2)`` (2 where
+no bandwidth suffices): the requirement shares the policy would otherwise have to learn
+from the gains.
+
+Supported: per-loop CPUs and ``time_control="closed_form"`` (the default scenarios); any cost
+mode (the requirement uses the stationary bound's penalty point; in the dynamic mode that is
+a heuristic floor). The map is built for one cell's static scenario (its bandwidth, which the
+observation does not carry, and loop configurations): ``TrainedAgent.for_env`` rebuilds it for
+the env an agent is deployed in.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
+
+from baselines.joint import bandwidth_for_task_bits
+from baselines.p3 import solve_p3
+from sc3env.action import KAPPA_SHARE, KAPPA_UL, allocation_to_action
+from sc3env.control import excess_cost
+from sc3env.env import GAIN_SPAN_DB
+from sc3env.link import rate_bps
+
+__all__ = [
+    "STRUCTURES",
+    "STRUCTURE_DEFAULTS",
+    "Plan",
+    "RequirementMap",
+    "RequirementVecEnv",
+    "RequirementWrapper",
+    "resolve_structure_kwargs",
+    "structure_map",
+]
+
+STRUCTURES = ("none", "requirement")
+"""Values of the ``structure`` hyperparameter."""
+SERVED_RULES = ("cost", "fit")
+"""``structure_kwargs.served_rule``: how the floored loops are chosen (RequirementMap)."""
+ENUMERATE_MAX_K = 12
+"""Up to this many loops the served set of an infeasible cycle is chosen exhaustively."""
+COST_ENUMERATE_MAX_K = 8
+"""Up to this many loops ``served_rule="cost"`` compares every set of floors (2^K)."""
+_LN2 = math.log(2.0)
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What the map derives from a batch of observations ``(N, n_obs)`` (arrays ``(N, K)``)."""
+
+    obs: np.ndarray
+    c_ul_hz: np.ndarray
+    c_dl_hz: np.ndarray
+    requirement_hz: np.ndarray
+    """Least bandwidth beating the penalty (``inf``: none suffices)."""
+    served: np.ndarray
+    floor_hz: np.ndarray
+    slack_hz: np.ndarray
+    """``(N,)``: the bandwidth left after the floors, split by the policy."""
+
+
+class RequirementMap:
+    """Policy action + observation -> env action, with requirement floors (module docstring).
+
+    Pure and batched: every method takes observations ``(N, n_obs)`` or ``(n_obs,)``.
+    """
+
+    def __init__(
+        self,
+        loops: Any,
+        *,
+        bandwidth_hz: float,
+        center_db: float,
+        unstable_penalty: float,
+        n_obs: int,
+        features: bool = True,
+        floor_scale: float = 1.0,
+        ul_residual: float = 0.0,
+        served_rule: str = "cost",
+    ) -> None:
+        loops = tuple(loops)
+        if not loops:
+            raise ValueError("need at least one loop")
+        if not floor_scale > 0 or not math.isfinite(floor_scale):
+            raise ValueError(f"floor_scale must be finite and > 0, got {floor_scale!r}")
+        if not ul_residual >= 0 or not math.isfinite(ul_residual):
+            raise ValueError(f"ul_residual must be finite and >= 0, got {ul_residual!r}")
+        self.loops = loops
+        self.k = len(loops)
+        self.bandwidth_hz = float(bandwidth_hz)
+        self.center_db = float(center_db)
+        self.unstable_penalty = float(unstable_penalty)
+        self.n_obs = int(n_obs)
+        self.features = bool(features)
+        if served_rule not in SERVED_RULES:
+            raise ValueError(f"served_rule must be one of {SERVED_RULES}, got {served_rule!r}")
+        self.floor_scale = float(floor_scale)
+        self.ul_residual = float(ul_residual)
+        self.served_rule = served_rule
+
+        def arr(f: str) -> np.ndarray:
+            return np.array([float(getattr(lp, f)) for lp in loops])
+
+        # c = P g / N0 per unit gain (LoopConfig.snr_coefficients_hz at g = 1).
+        unit = [lp.snr_coefficients_hz(1.0, 1.0) for lp in loops]
+        self.c_per_gain_ul = np.array([float(u) for u, _ in unit])
+        self.c_per_gain_dl = np.array([float(d) for _, d in unit])
+        self.rho = arr("rho")
+        self.cycle_s = arr("cycle_s")
+        self.gamma_s_per_bit = arr("alpha_cycles_per_bit") / (self.rho * arr("cpu_hz"))
+        # Task bits where the stationary excess equals the penalty unstable_penalty * s:
+        # s / (2^(2 (D - a) / n) - 1) = P  <=>  D = a + n / (2 ln 2) log(1 + s / P).
+        scale = arr("lqr_scale")
+        self.n_state = arr("n_state")
+        self.log2_det_a = arr("log2_det_a")
+        self.lqr_scale = scale
+        z = np.where(scale > 0, math.log1p(1.0 / self.unstable_penalty), 0.0)
+        d = arr("log2_det_a") + arr("n_state") / (2.0 * _LN2) * z
+        # Strictly inside: the stable domain is open and the cap is tight at D_P.
+        self.task_bits_req = d + 1e-9 * np.maximum(1.0, np.abs(d))
+        self.penalty = self.unstable_penalty * scale
+        if self.k <= ENUMERATE_MAX_K:
+            idx = np.arange(2**self.k)[:, None]
+            self._subsets = ((idx >> np.arange(self.k)) & 1).astype(bool)
+            # Normalized so that the bandwidth tie-break (< 1e-9) never outweighs a penalty.
+            pen = self.penalty / max(float(self.penalty.max()), 1e-300)
+            self._subset_penalty = self._subsets.astype(float) @ np.maximum(pen, 1e-6)
+
+    # -- construction ------------------------------------------------------------------
+    @classmethod
+    def from_env(cls, env: gym.Env, **options: Any) -> RequirementMap:
+        """The map for ``env``'s scenario (static configuration only)."""
+        u = env.unwrapped
+        sc = u.scenario
+        if sc.cpu_shared or sc.time_control != "closed_form":
+            raise ValueError(
+                "structure 'requirement' supports per-loop CPUs and time_control='closed_form' "
+                f"only (got cpu_shared={sc.cpu_shared}, time_control={sc.time_control!r})"
+            )
+        return cls(
+            u.loops,
+            bandwidth_hz=float(sc.bandwidth_hz),
+            center_db=float(u.gain_center_db),
+            unstable_penalty=float(sc.unstable_penalty),
+            n_obs=int(u.observation_space.shape[-1]),
+            **options,
+        )
+
+    @property
+    def n_features(self) -> int:
+        return 2 * self.k + 1 if self.features else 0
+
+    def observation_space(self) -> spaces.Box:
+        """The policy's observation space: the env's plus the features."""
+        return spaces.Box(-1.0, 1.0, (self.n_obs + self.n_features,), dtype=np.float32)
+
+    # -- the map -----------------------------------------------------------------------
+    def plan(self, observation: np.ndarray) -> Plan:
+        """Decode gains, requirements, served set and floors from observations."""
+        obs = np.atleast_2d(np.asarray(observation, dtype=np.float32))
+        if obs.shape[-1] != self.n_obs:
+            raise ValueError(f"observation must have last dimension {self.n_obs}, got {obs.shape}")
+        k = self.k
+        x = obs[:, : 2 * k].astype(np.float64)
+        g = 10.0 ** ((GAIN_SPAN_DB * x + self.center_db) / 10.0)
+        c_u = self.c_per_gain_ul * g[:, :k]
+        c_d = self.c_per_gain_dl * g[:, k:]
+        req = bandwidth_for_task_bits(
+            c_u, c_d, self.rho, self.gamma_s_per_bit, self.cycle_s, self.task_bits_req
+        )
+        req = np.asarray(req, dtype=float) * self.floor_scale
+        served = self.served_set(req)
+        floor = np.where(served, req, 0.0)
+        slack = self.bandwidth_hz - floor.sum(axis=1)
+        return Plan(obs, c_u, c_d, req, served, floor, slack)
+
+    def served_set(self, requirement_hz: np.ndarray) -> np.ndarray:
+        """Loops whose floors are granted ``(N, K)``: all when they fit together (with some
+        slack); otherwise the set whose floors fit that leaves the least penalty unpaid (the
+        given-up loops cost their penalty ``unstable_penalty * lqr_scale``), ties to the
+        smaller total floor; exhaustive for ``K <= ENUMERATE_MAX_K``, else the most loops by
+        ascending requirement."""
+        req = requirement_hz
+        cap = self.bandwidth_hz * (1.0 - 1e-6)
+        finite = np.isfinite(req)
+        if self.k > ENUMERATE_MAX_K:
+            order = np.argsort(req, axis=1, kind="stable")
+            fits = np.cumsum(np.take_along_axis(req, order, axis=1), axis=1) < cap
+            served = np.zeros(req.shape, dtype=bool)
+            np.put_along_axis(served, order, fits, axis=1)
+            return served
+        subsets = self._subsets  # (2^K, K) bool
+        total = np.where(finite, req, 2.0 * cap) @ subsets.T.astype(float)  # (N, 2^K)
+        fits = total < cap
+        # Score: penalty kept (served) first, then less bandwidth (tie-break < any penalty).
+        score = np.where(fits, self._subset_penalty[None] - 1e-9 * total / cap, -np.inf)
+        return subsets[np.argmax(score, axis=1)]
+
+    def observe(self, plan: Plan) -> np.ndarray:
+        """The policy's observations ``(N, n_obs + n_features)`` (float32)."""
+        if not self.features:
+            return plan.obs.copy()
+        share = np.where(
+            np.isfinite(plan.requirement_hz), plan.requirement_hz / self.bandwidth_hz, 2.0
+        )
+        feats = np.concatenate(
+            [
+                np.minimum(share, 2.0) - 1.0,
+                np.where(plan.served, 1.0, -1.0),
+                (2.0 * plan.slack_hz / self.bandwidth_hz - 1.0)[:, None],
+            ],
+            axis=1,
+        )
+        return np.concatenate([plan.obs, np.clip(feats, -1.0, 1.0).astype(np.float32)], axis=1)
+
+    def allocation(self, plan: Plan, action: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(B_u, B_d)`` ``(N, K)`` for policy actions ``(N, 2K)`` (or ``(2K,)``)."""
+        k = self.k
+        a = np.clip(np.atleast_2d(np.asarray(action, dtype=np.float64)), -1.0, 1.0)
+        if a.shape != (plan.obs.shape[0], 2 * k):
+            raise ValueError(f"action must have shape {(plan.obs.shape[0], 2 * k)}, got {a.shape}")
+        logits = KAPPA_SHARE * a[:, :k]
+        e = np.exp(logits - logits.max(axis=1, keepdims=True))
+        p = e / e.sum(axis=1, keepdims=True)
+        if self.served_rule == "cost" and k <= COST_ENUMERATE_MAX_K:
+            b_u, b_d = self._cheapest_floors(plan, p)
+        else:
+            total = plan.floor_hz + plan.slack_hz[:, None] * p
+            sol = solve_p3(plan.c_ul_hz, plan.c_dl_hz, self.rho, total)
+            b_u = np.asarray(sol.bandwidth_ul_hz, dtype=float)
+            b_d = np.asarray(sol.bandwidth_dl_hz, dtype=float)
+        total = b_u + b_d
+        if self.ul_residual > 0:
+            logit = np.log(b_u) - np.log(b_d) + self.ul_residual * KAPPA_UL * a[:, k:]
+            phi = 1.0 / (1.0 + np.exp(-logit))
+            b_u, b_d = total * phi, total * (1.0 - phi)
+        return b_u, b_d
+
+    def _cheapest_floors(self, plan: Plan, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``served_rule="cost"``: over every set of floored loops whose floors fit, the
+        allocation ``floors + slack * p`` (P3 splits) of least estimated cost; ties go to
+        the set with more floors (the full set whenever it is as cheap)."""
+        req = plan.requirement_hz[:, None, :]  # (N, 1, K)
+        sub = self._subsets[None]  # (1, M, K)
+        floors = np.where(sub, np.where(np.isfinite(req), req, 0.0), 0.0)  # (N, M, K)
+        total = floors.sum(axis=2)
+        cap = self.bandwidth_hz * (1.0 - 1e-6)
+        fits = (total < cap) & ~np.any(sub & ~np.isfinite(req), axis=2)
+        slack = np.where(fits, self.bandwidth_hz - total, self.bandwidth_hz)
+        w = np.where(fits[..., None], floors, 0.0) + slack[..., None] * p[:, None, :]
+        c_u, c_d = plan.c_ul_hz[:, None, :], plan.c_dl_hz[:, None, :]
+        sol = solve_p3(c_u, c_d, self.rho, w)
+        bu = np.asarray(sol.bandwidth_ul_hz, dtype=float)
+        bd = np.asarray(sol.bandwidth_dl_hz, dtype=float)
+        cost = self.estimated_cost(c_u, c_d, bu, bd).sum(axis=2)
+        # Ties (within rounding) go to the set with more floors.
+        missing = (self.k - sub[0].sum(axis=1))[None]
+        score = np.where(fits, cost * (1.0 + 1e-12 * missing) + 1e-300 * missing, np.inf)
+        pick = np.argmin(score, axis=1)
+        rows = np.arange(w.shape[0])
+        return bu[rows, pick], bd[rows, pick]
+
+    def estimated_cost(
+        self, c_ul_hz: np.ndarray, c_dl_hz: np.ndarray, b_u: np.ndarray, b_d: np.ndarray
+    ) -> np.ndarray:
+        """Per-loop excess cost the stationary bound gives an allocation (capped at the
+        penalty) at the observed gains: the env's reward model, eq. (9), Theorem 1 times."""
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            g = (
+                1.0 / (self.rho * rate_bps(b_u, c_ul_hz))
+                + 1.0 / rate_bps(b_d, c_dl_hz)
+                + self.gamma_s_per_bit
+            )
+            d = self.cycle_s / g
+        e = excess_cost(d, self.n_state, self.log2_det_a, self.lqr_scale)
+        return np.minimum(e, self.penalty)
+
+    def env_action(self, plan: Plan, action: np.ndarray) -> np.ndarray:
+        """The raw env action ``(N, 2K)`` float32 realizing :meth:`allocation`."""
+        b_u, b_d = self.allocation(plan, action)
+        return allocation_to_action(b_u, b_d)
+
+    def to_config(self) -> dict[str, Any]:
+        return {
+            "features": self.features,
+            "floor_scale": self.floor_scale,
+            "ul_residual": self.ul_residual,
+            "served_rule": self.served_rule,
+        }
+
+
+STRUCTURE_DEFAULTS: dict[str, Any] = {
+    "features": True,
+    "floor_scale": 1.0,
+    "ul_residual": 0.0,
+    "served_rule": "cost",
+}
+"""Defaults of ``structure_kwargs`` (``train.py`` records them resolved in ``config.json``)."""
+
+
+def resolve_structure_kwargs(options: dict[str, Any] | None) -> dict[str, Any]:
+    """``options`` over :data:`STRUCTURE_DEFAULTS`; unknown keys raise ``ValueError``."""
+    options = dict(options or {})
+    unknown = sorted(set(options) - set(STRUCTURE_DEFAULTS))
+    if unknown:
+        raise ValueError(f"unknown structure_kwargs {unknown}; known: {sorted(STRUCTURE_DEFAULTS)}")
+    return {**STRUCTURE_DEFAULTS, **options}
+
+
+def structure_map(
+    structure: str | None, env_kwargs: dict[str, Any], options: dict[str, Any] | None = None
+) -> RequirementMap | None:
+    """The map for a ``structure`` hyperparameter (``None`` for ``"none"``)."""
+    name = "none" if structure in (None, "") else str(structure)
+    if name not in STRUCTURES:
+        raise ValueError(f"structure must be one of {STRUCTURES}, got {structure!r}")
+    if name == "none":
+        return None
+    from agents.factory import ENV_ID
+
+    env = gym.make(ENV_ID, **env_kwargs)
+    try:
+        return RequirementMap.from_env(env, **resolve_structure_kwargs(options))
+    finally:
+        env.close()
+
+
+class RequirementWrapper(gym.Wrapper):
+    """One env with the requirement map: the agent's action is the policy action; the
+    observation has the features appended (``features=True``). ``info["env_action"]`` is
+    the raw action the env received."""
+
+    def __init__(self, env: gym.Env, rmap: RequirementMap | None = None, **options: Any) -> None:
+        super().__init__(env)
+        self.rmap = rmap if rmap is not None else RequirementMap.from_env(env, **options)
+        self.observation_space = self.rmap.observation_space()
+        self.action_space = env.action_space
+        self._plan: Plan | None = None
+
+    def reset(self, **kwargs: Any) -> tuple[np.ndarray, dict[str, Any]]:
+        obs, info = self.env.reset(**kwargs)
+        self._plan = self.rmap.plan(obs)
+        return self.rmap.observe(self._plan)[0], info
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        if self._plan is None:
+            raise RuntimeError("call reset() before step()")
+        env_action = self.rmap.env_action(self._plan, action)[0]
+        obs, reward, terminated, truncated, info = self.env.step(env_action)
+        info["env_action"] = env_action
+        self._plan = self.rmap.plan(obs)
+        return self.rmap.observe(self._plan)[0], reward, terminated, truncated, info
+
+
+class RequirementVecEnv(VecEnvWrapper):
+    """The same map over an SB3 VecEnv, batched in the learner's process (one requirement
+    solve for all envs per step). Terminal observations get the features too."""
+
+    def __init__(self, venv: VecEnv, rmap: RequirementMap) -> None:
+        super().__init__(venv, observation_space=rmap.observation_space())
+        self.rmap = rmap
+        self._plan: Plan | None = None
+
+    def reset(self) -> np.ndarray:
+        obs = self.venv.reset()
+        self._plan = self.rmap.plan(obs)
+        return self.rmap.observe(self._plan)
+
+    def step_async(self, actions: np.ndarray) -> None:
+        if self._plan is None:
+            raise RuntimeError("call reset() before step()")
+        self.venv.step_async(self.rmap.env_action(self._plan, actions))
+
+    def step_wait(self) -> Any:
+        obs, rewards, dones, infos = self.venv.step_wait()
+        for info in infos:
+            term = info.get("terminal_observation")
+            if term is not None:
+                info["terminal_observation"] = self.rmap.observe(self.rmap.plan(term))[0]
+        self._plan = self.rmap.plan(obs)
+        return self.rmap.observe(self._plan), rewards, dones, infos
