@@ -22,7 +22,7 @@ run: $(VENV)/.installed
 	$(PY) evaluate.py paper --out $(OUT)/paper
 	@echo "Paper reproduction written to $(OUT)/paper (summary.md, fig*.png, fig*.csv)"
 	$(PY) evaluate.py compare --scenario default --n-seeds 10 --seed0 3000000 --sweep bandwidth_hz=100e3,200e3,400e3 \
-		--agents $(wildcard agents/trained/*/model.zip) --out $(OUT)/compare
+		--agents $(wildcard agents/trained/*_stationary/model.zip) --out $(OUT)/compare
 	@echo "Scheme/agent comparison written to $(OUT)/compare: report $(OUT)/compare/summary.md"
 
 test: $(VENV)/.installed lint
