@@ -24,6 +24,9 @@ run: $(VENV)/.installed
 	$(PY) evaluate.py compare --scenario default --n-seeds 10 --seed0 3000000 --sweep bandwidth_hz=100e3,200e3,400e3 \
 		--agents $(wildcard agents/trained/*_stationary/model.zip) --out $(OUT)/compare
 	@echo "Scheme/agent comparison written to $(OUT)/compare: report $(OUT)/compare/summary.md"
+	$(PY) evaluate.py compare --scenario default --cost-mode dynamic --n-seeds 10 --seed0 3000000 \
+		--agents $(wildcard agents/trained/*_dynamic/model.zip) --out $(OUT)/compare_dynamic
+	@echo "Dynamic-mode comparison (vs the myopic JointOptimal) written to $(OUT)/compare_dynamic"
 
 test: $(VENV)/.installed lint
 	$(PY) -m pytest -n 2 -q

@@ -45,8 +45,12 @@ sc3env/MultiLoop-v0:
       structure: requirement
     default:dynamic:
       # The entropy state carries over but contracts fast (~0.3 per cycle near the optimum):
-      # gamma 0.5 with a decaying rate tied myopic JointOptimal (+0.09% on 50 seeds, 1M
-      # steps); gamma 0.9 at a constant 3e-4 drifted to +2.5%.
+      # gamma 0.5 with a decaying rate tied myopic JointOptimal (-0.17% on the 10 test seeds,
+      # +0.09% on 50 seeds, 1M steps: agents/trained/ppo_default_dynamic); gamma 0.9 at a
+      # constant 3e-4 drifted to +2.5%. The requirement structure (stationary-bound floors, a
+      # heuristic here) did worse: +0.51% (gamma 0.5) and +0.82% (gamma 0.8) on 50 seeds at
+      # 1.5M, so structure stays "none" in this mode.
+      structure: none
       gamma: 0.5
       learning_rate: lin_3.0e-4
   sac:
