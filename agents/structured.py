@@ -61,7 +61,7 @@ import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 
-from baselines.joint import bandwidth_for_task_bits
+from baselines.joint import bandwidth_for_task_bits, penalty_task_bits
 from baselines.p3 import solve_p3
 from sc3env.action import KAPPA_SHARE, KAPPA_UL, allocation_to_action
 from sc3env.control import excess_cost
@@ -87,7 +87,6 @@ ENUMERATE_MAX_K = 12
 """Up to this many loops the served set of an infeasible cycle is chosen exhaustively."""
 COST_ENUMERATE_MAX_K = 8
 """Up to this many loops ``served_rule="cost"`` compares every set of floors (2^K)."""
-_LN2 = math.log(2.0)
 
 
 @dataclass(frozen=True)
@@ -154,17 +153,20 @@ class RequirementMap:
         self.rho = arr("rho")
         self.cycle_s = arr("cycle_s")
         self.gamma_s_per_bit = arr("alpha_cycles_per_bit") / (self.rho * arr("cpu_hz"))
-        # Task bits where the stationary excess equals the penalty unstable_penalty * s:
-        # s / (2^(2 (D - a) / n) - 1) = P  <=>  D = a + n / (2 ln 2) log(1 + s / P).
         scale = arr("lqr_scale")
         self.n_state = arr("n_state")
         self.log2_det_a = arr("log2_det_a")
         self.lqr_scale = scale
-        z = np.where(scale > 0, math.log1p(1.0 / self.unstable_penalty), 0.0)
-        d = arr("log2_det_a") + arr("n_state") / (2.0 * _LN2) * z
-        # Strictly inside: the stable domain is open and the cap is tight at D_P.
-        self.task_bits_req = d + 1e-9 * np.maximum(1.0, np.abs(d))
         self.penalty = self.unstable_penalty * scale
+        # Task bits where the stationary excess equals the penalty unstable_penalty * s (a
+        # loop with s = 0 costs nothing once stable: its point is the stability edge).
+        self.task_bits_req = penalty_task_bits(
+            self.log2_det_a,
+            self.n_state,
+            scale,
+            np.where(scale > 0, self.penalty, np.inf),
+            strict=True,
+        )
         if self.k <= ENUMERATE_MAX_K:
             idx = np.arange(2**self.k)[:, None]
             self._subsets = ((idx >> np.arange(self.k)) & 1).astype(bool)

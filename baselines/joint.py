@@ -65,6 +65,7 @@ __all__ = [
     "JointSolution",
     "bandwidth_for_task_bits",
     "loop_parameter_arrays",
+    "penalty_task_bits",
     "solve_joint",
 ]
 
@@ -254,22 +255,35 @@ class JointSolution:
 # --------------------------------------------------------------------------------------
 # Per-loop evaluation in normalized variables x = (B_u / B_max, B_d / B_max[, f / f_max]).
 # --------------------------------------------------------------------------------------
+class _CostOfBits:
+    """A loop's cost and its first two derivatives in the task bits D (``inf`` where the
+    loop is unstable), with the per-loop constants computed once per problem."""
+
+    def __init__(self, prob: JointProblem) -> None:
+        self.dynamic = prob.cost_mode == "dynamic"
+        self.beta = beta = 2.0 * _LN2 / prob.n_state
+        self.log2_det_a = prob.log2_det_a
+        self.log_coef = prob.dynamic_log_coef
+        s = prob.lqr_scale
+        self.s, self.sb, self.sb2 = s, s * beta, s * beta * beta
+
+    def __call__(self, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Call under ``np.errstate(all="ignore")``."""
+        if self.dynamic:
+            c = np.exp(self.log_coef - self.beta * d)
+            return c, -self.beta * c, self.beta * self.beta * c
+        margin = d - self.log2_det_a
+        # Written in r = 1/(e^z - 1) so that huge margins give 0, not inf/inf.
+        r = 1.0 / np.expm1(self.beta * np.maximum(margin, 0.0))
+        c = np.where(margin > 0, self.s * r, np.inf)  # also where D is undefined (NaN)
+        r1 = 1.0 + r
+        return c, -self.sb * r1 * r, self.sb2 * r1 * (r1 + r) * r
+
+
 def _cost_of_d(prob: JointProblem, d: np.ndarray) -> tuple[np.ndarray, ...]:
     """Cost and its first two derivatives in D (inf where the loop is unstable)."""
-    beta = 2.0 * _LN2 / prob.n_state
-    if prob.cost_mode == "dynamic":
-        c = np.exp(prob.dynamic_log_coef - beta * d)
-        return c, -beta * c, beta * beta * c
-    margin = d - prob.log2_det_a
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        em = np.expm1(beta * np.maximum(margin, 0.0))
-        # Written in r = 1/(e^z - 1) so that huge margins give 0, not inf/inf.
-        r = 1.0 / em
-        s = prob.lqr_scale
-        c = np.where(margin > 0, s * r, np.inf)
-        c1 = -s * beta * (1.0 + r) * r
-        c2 = s * beta * beta * (1.0 + r) * (1.0 + 2.0 * r) * r
-    return c, c1, c2
+        return _CostOfBits(prob)(d)
 
 
 def _gamma(prob: JointProblem, y: np.ndarray | None) -> tuple[np.ndarray, ...]:
@@ -418,35 +432,13 @@ class _BandwidthModel:
     precomputed (no stacking, no batched linear algebra: the K = 1024 hot path)."""
 
     def __init__(self, prob: JointProblem) -> None:
-        self.dynamic = prob.cost_mode == "dynamic"
         self.b = prob.bandwidth_hz[:, None]
         self.b2 = self.b * self.b
         self.c_u, self.c_d = prob.c_ul_hz, prob.c_dl_hz
         self.w_u = _LN2 / prob.rho
         self.gam = _gamma(prob, None)[0]
         self.t = prob.cycle_s
-        beta = 2.0 * _LN2 / prob.n_state
-        self.beta = beta
-        self.log2_det_a = prob.log2_det_a
-        self.log_coef = prob.dynamic_log_coef
-        s = prob.lqr_scale
-        self.s, self.sb, self.sb2 = s, s * beta, s * beta * beta
-        # s / expm1(0) is inf (an unstable loop) only where s > 0.
-        self.zero_scale = bool(np.any(s == 0))
-
-    def cost(self, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """:func:`_cost_of_d` (call under ``np.errstate(all="ignore")``)."""
-        if self.dynamic:
-            c = np.exp(self.log_coef - self.beta * d)
-            return c, -self.beta * c, self.beta * self.beta * c
-        margin = d - self.log2_det_a
-        r = 1.0 / np.expm1(self.beta * np.maximum(margin, 0.0))  # inf at or past the edge
-        c = self.s * r
-        if self.zero_scale:
-            c = np.where(margin > 0, c, np.inf)
-        r1 = 1.0 + r
-        c1 = -self.sb * r1 * r
-        return c, c1, self.sb2 * r1 * (r1 + r) * r
+        self.cost = _CostOfBits(prob)
 
     def evaluate(self, xu: np.ndarray, xd: np.ndarray, derivatives: bool):
         """``(c, d)`` or ``(c, d, g_u, g_d, h_uu, h_ud, h_dd)`` at ``x = (xu, xd)``."""
@@ -783,16 +775,37 @@ def _bandwidth_nested(
     return np.exp(s)
 
 
+def penalty_task_bits(
+    log2_det_a: np.ndarray,
+    n_state: np.ndarray,
+    lqr_scale: np.ndarray,
+    penalty: np.ndarray,
+    *,
+    strict: bool = False,
+) -> np.ndarray:
+    """Stationary mode: the task bits at which a loop's excess cost ``s / (2^(2 (D - a)/n)
+    - 1)`` (eq. (9)) equals its penalty ``P``, ``a + n/(2 ln 2) log(1 + s/P)`` (``a``, the
+    stability edge, for ``P = inf``). A loop beats its penalty iff ``D`` exceeds this, so
+    :func:`bandwidth_for_task_bits` at it is the bandwidth the loop needs. ``strict``: nudged
+    up by 1e-9 relative, strictly inside (the stable domain is open; the cap is tight)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = np.log1p(np.asarray(lqr_scale, dtype=float) / penalty)
+    d = log2_det_a + np.asarray(n_state, dtype=float) / (2.0 * _LN2) * z
+    return _strictly_above(d) if strict else d
+
+
+def _strictly_above(d: np.ndarray) -> np.ndarray:
+    return d + 1e-9 * np.maximum(1.0, np.abs(d))
+
+
 def _penalty_task_bits(prob: JointProblem) -> np.ndarray:
-    """Task bits at which the cost equals the penalty: stationary ``a + n/(2 ln 2)
-    log(1 + s/P)`` (``a``, the stability edge, without a penalty); dynamic
-    ``(log_coef - log P) / beta`` (``-inf`` without one: every D is fine)."""
-    with np.errstate(divide="ignore"):
-        if prob.cost_mode == "dynamic":
-            beta = 2.0 * _LN2 / prob.n_state
+    """Task bits at which the cost equals the penalty: stationary, :func:`penalty_task_bits`;
+    dynamic ``(log_coef - log P) / beta`` (``-inf`` without one: every D is fine)."""
+    if prob.cost_mode == "dynamic":
+        beta = 2.0 * _LN2 / prob.n_state
+        with np.errstate(divide="ignore"):
             return (prob.dynamic_log_coef - np.log(prob.penalty)) / beta
-        z = np.log1p(prob.lqr_scale / prob.penalty)
-    return prob.log2_det_a + prob.n_state / (2.0 * _LN2) * z
+    return penalty_task_bits(prob.log2_det_a, prob.n_state, prob.lqr_scale, prob.penalty)
 
 
 # --------------------------------------------------------------------------------------
@@ -821,9 +834,7 @@ def _required_bandwidth(prob: JointProblem, y: np.ndarray | None) -> _Requiremen
     """Bandwidth (and its split) each loop needs to beat its penalty, or to be stable
     without one, at CPU shares ``y`` (shared CPU) or its own CPU."""
     gam = _gamma(prob, y)[0]
-    d_req = _penalty_task_bits(prob)
-    # Strictly inside: the stable domain is open (D > a) and the cap is tight at D_P.
-    d_req = d_req + 1e-9 * np.maximum(1.0, np.abs(d_req))
+    d_req = _strictly_above(_penalty_task_bits(prob))
     return _requirement(
         prob.c_ul_hz,
         prob.c_dl_hz,
