@@ -38,15 +38,34 @@ inside the domain. That requirement is the convex problem ``min B_u + B_d`` s.t.
 met) is solved by a 2-D Newton method in ``(log B_u, log B_d)`` (:func:`_requirement_newton`,
 a few iterations; a bracketing fallback covers the rest).
 
-The penalty makes the stationary problem non-convex (which loops to give up is a choice).
-It is solved exactly by branch and bound over the set of given-up loops: any solution that
-gives up the set ``Z`` costs at least ``sum_{j not in Z} alone_j + sum_{j in Z} P_j``, where
-``alone_j`` is loop ``j``'s cost with the whole cell to itself. Sets are explored in
-increasing order of that bound, each solved exactly as a convex problem, until the bound
-reaches the incumbent: optimality is then proven. When penalties are large against the
-costs (the env's default), the root (serve every loop that can beat its penalty) is proven
-optimal at once. A cap on explored sets (``MAX_SUBSETS``) bounds the work; if it is ever
-reached, ``optimality_gap`` reports the proven distance to the optimum.
+The penalty makes the problem non-convex: which loops to give up is a choice, and in a
+congested cell (one that cannot serve every loop) it is the whole problem. Each loop's capped
+cost as a function of its resources is flat at ``P_k`` below its requirement ``r_k`` and
+convex above it; the served set is chosen exactly, with a certificate:
+
+1. Root: serve every loop that can beat its penalty (``allowed``) if they fit together,
+   else the most that fit. Its convex optimum and price ``nu`` give the tangent bound, which
+   proves the root optimal at once in the common, uncongested case.
+2. Otherwise the Lagrangian dual of the coupling constraint(s),
+   ``d(lam) = sum_k min(P_k, psi_k(lam)) - lam B`` with ``psi_k(lam) = min_{x >= r_k}
+   c_k(x) + lam x``, is a lower bound on the optimum at ANY price. It is concave in ``lam``,
+   smooth between the per-loop thresholds ``t_k`` (``psi_k(t_k) = P_k``) and kinked at them;
+   it is maximized exactly by a binary search over the sorted thresholds and a Newton step
+   within the piece (:func:`_maximize_dual`; with a shared CPU, the two prices in turn).
+   The per-loop minima are one- or two-dimensional Newton solves, vectorized over loops.
+3. From the dual at its best price, any served set ``S`` costs at least ``d(lam) +
+   sum_{k in S xor S(lam)} |psi_k(lam) - P_k|``. Sets are explored in increasing order of
+   that bound (best first), each solved exactly as a convex problem, until the next bound
+   reaches the incumbent: optimality is then proven. The dual's own served set ``S(lam)``
+   comes first; only loops whose choice is nearly indifferent at the price are ever flipped.
+   Cells of at most ``ENUMERATE_MAX_K`` loops are settled by enumerating every set instead.
+
+``optimality_gap`` is the proven distance of ``objective`` to the true optimum: 0 (to
+rounding) when the search finished, else (``MAX_SUBSETS`` sets tried) the incumbent less the
+least bound not yet explored. A starved cell, where no loop can beat its penalty, costs the
+sum of penalties whatever it does; it gets the equal share of the cell split by (P3).
+Independent checks (tests/test_joint_congested.py): exhaustive enumeration of the served
+sets (:func:`enumerate_served_sets`) and a knapsack dynamic programme over a bandwidth grid.
 """
 
 from __future__ import annotations
@@ -64,6 +83,7 @@ __all__ = [
     "JointProblem",
     "JointSolution",
     "bandwidth_for_task_bits",
+    "enumerate_served_sets",
     "loop_parameter_arrays",
     "penalty_task_bits",
     "solve_joint",
@@ -164,8 +184,8 @@ class JointProblem:
             object.__setattr__(self, "cpu_hz", cpu)
         pen = np.inf if self.penalty is None else np.asarray(self.penalty, float)
         pen = np.broadcast_to(pen, shape if batch else shape[1:]).reshape(shape).copy()
-        if np.any(np.isnan(pen)) or np.any(pen <= 0):
-            raise ValueError("penalty must be > 0 (inf for none)")
+        if np.any(np.isnan(pen)) or np.any(pen < 0):
+            raise ValueError("penalty must be >= 0 (inf for none)")
         object.__setattr__(self, "penalty", pen)
         if self.cost_mode == "dynamic":
             if self.dynamic_log_coef is None:
@@ -809,6 +829,275 @@ def _penalty_task_bits(prob: JointProblem) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------------------
+# The Lagrangian dual of the served-set choice (congested cells).
+# --------------------------------------------------------------------------------------
+# With prices lam >= 0 on the coupling constraints (normalized units: cost per unit of x),
+#   d(lam) = sum_k min(P_k, psi_k(lam)) - lam . 1,   psi_k(lam) = min_{x_k} c_k(x_k) + lam . E x_k
+# is a lower bound on the optimum at ANY lam (weak duality; c_k uncapped and convex, the cap
+# only enters through min(P_k, .)). A loop served at all gets at least its requirement r_k
+# (below it, its capped cost is P_k and its resources are better given back), so on its
+# served branch the inner minimum may be taken over x_k >= r_k: psi^S_k >= psi_k, and
+# psi^S_k = P_k + lam . E r_k when the free minimizer lies below r_k (convexity).
+# psi_k is concave and increasing in lam, with d psi_k / d lam = E x_k (envelope theorem).
+@dataclass(frozen=True)
+class _Dual:
+    """The dual at prices ``lam`` (N, m): per-loop served-branch values ``psi`` (N, K),
+    resources ``use`` (N, K, m) at the per-loop minimizers, the per-loop minimizers ``x``,
+    ``slope = d use / d lam`` (N, K, m, m) and the bound ``value`` (N,)."""
+
+    lam: np.ndarray
+    psi: np.ndarray
+    use: np.ndarray
+    value: np.ndarray
+    x: np.ndarray
+    slope: np.ndarray
+
+    def where(self, pick: np.ndarray, other: _Dual) -> _Dual:
+        """Per cell: ``self`` where ``pick``, else ``other``."""
+        out = {}
+        for f in fields(self):
+            a, b = getattr(self, f.name), getattr(other, f.name)
+            out[f.name] = np.where(pick.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
+        return _Dual(**out)
+
+
+def _price_response(
+    prob: JointProblem,
+    lam: np.ndarray,
+    x0: np.ndarray,
+    mask: np.ndarray,
+    max_iter: int = 100,
+    halvings: int = 60,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-loop ``argmin_x c_k(x) + lam_k . E x`` by damped Newton from ``x0`` (inside the
+    domain), loops independent; ``lam`` (N, K, m). Returns ``(x, value, slope)`` with
+    ``slope = -E H^-1 E^T``; ``value`` is a lower estimate (less the Newton decrement) of the
+    minimum, ``inf`` off ``mask``."""
+    p = x0.shape[-1]
+    e = _constraint_matrix(p)
+    lin = lam @ e  # (N, K, p): the price of each coordinate
+    model = None if prob.cpu_shared else _BandwidthModel(prob)
+    x = np.where(mask[..., None], x0, 0.5)
+    done = ~mask
+    dec = np.zeros(mask.shape)
+
+    def newton_step(x_):
+        if model is None:
+            c_, _, grad, hess = _evaluate(prob, x_)
+            eye = np.eye(p)
+            ridge = 1e-12 * np.trace(hess, axis1=-2, axis2=-1) + 1e-300
+            hess = hess + ridge[..., None, None] * eye
+            good = np.isfinite(hess).all(axis=(-2, -1)) & np.isfinite(c_)
+            hinv = np.linalg.inv(np.where(good[..., None, None], hess, eye))
+            gl = grad + lin
+            step = -np.einsum("nkpq,nkq->nkp", hinv, gl)
+            slope = -np.einsum("ip,nkpq,jq->nkij", e, hinv, e)
+            return c_, step, -np.einsum("nkp,nkp->nk", gl, step), slope, good
+        c_, _, g1, g2, h11, h12, h22 = model.evaluate(x_[..., 0], x_[..., 1], True)
+        ridge = 1e-12 * (h11 + h22) + 1e-300
+        h11, h22 = h11 + ridge, h22 + ridge
+        # Inverse through H / tr(H): an underflowed cost has a Hessian of ~1e-300.
+        inv_tr = 1.0 / (h11 + h22)
+        a11, a12, a22 = h11 * inv_tr, h12 * inv_tr, h22 * inv_tr
+        inv_det = inv_tr / (a11 * a22 - a12 * a12)
+        p1, p2 = g1 + lin[..., 0], g2 + lin[..., 1]
+        s1 = (a12 * p2 - a22 * p1) * inv_det
+        s2 = (a12 * p1 - a11 * p2) * inv_det
+        slope = (-(a11 + a22 - 2.0 * a12) * inv_det)[..., None, None]
+        good = np.isfinite(s1 + s2 + slope[..., 0, 0]) & np.isfinite(c_)
+        step = np.stack([np.where(good, s1, 0.0), np.where(good, s2, 0.0)], axis=-1)
+        return c_, step, -(p1 * step[..., 0] + p2 * step[..., 1]), slope, good
+
+    def value(x_: np.ndarray) -> np.ndarray:
+        if model is None:
+            c_ = _evaluate(prob, x_, derivatives=False)[0]
+        else:
+            c_ = model.evaluate(x_[..., 0], x_[..., 1], False)[0]
+        return c_ + np.einsum("nkp,nkp->nk", x_, lin)
+
+    for _ in range(max_iter):
+        c, step, dec, slope, good = newton_step(x)
+        f0 = c + np.einsum("nkp,nkp->nk", x, lin)
+        done |= (dec <= 1e-15 * np.abs(f0) + 1e-300) | ~good
+        if np.all(done):
+            break
+        t = np.where(done, 0.0, 1.0)
+        near = dec <= 1e-10 * np.abs(f0)
+        for _ in range(halvings):
+            xt = x + t[..., None] * step
+            ft = value(xt)
+            dom = np.all(xt > 0, axis=-1) & np.isfinite(ft)
+            # Near the minimum f changes at rounding level: accept what does not rise.
+            ok = dom & ((ft <= f0 - _ARMIJO * t * dec) | (near & (ft <= f0 + 1e-13 * np.abs(f0))))
+            ok |= t == 0
+            if np.all(ok):
+                break
+            t = np.where(ok, t, 0.5 * t)
+        t = np.where(ok, t, 0.0)
+        done |= t == 0
+        x = x + t[..., None] * step
+    val = value(x) - np.maximum(dec, 0.0)
+    return x, np.where(mask, val, np.inf), np.where(mask[..., None, None], slope, 0.0)
+
+
+def _dual_at(
+    prob: JointProblem,
+    lam: np.ndarray,
+    allowed: np.ndarray,
+    req_x: np.ndarray,
+    x0: np.ndarray,
+    max_iter: int = 100,
+    halvings: int = 60,
+) -> _Dual:
+    """The dual bound at prices ``lam`` (N, m) or per-loop ``(N, K, m)`` (then ``value`` is
+    not a bound; used for per-loop thresholds). ``req_x``: each allowed loop's requirement
+    point (normalized); ``x0``: starts of the per-loop Newton (inside the domain)."""
+    e = _constraint_matrix(x0.shape[-1])
+    lam_k = lam if lam.ndim == 3 else np.broadcast_to(lam[:, None, :], (*prob.shape, lam.shape[1]))
+    x, psi, slope = _price_response(prob, lam_k, x0, allowed, max_iter, halvings)
+    use = np.einsum("mp,nkp->nkm", e, x)
+    if not prob.cpu_shared:
+        # Served branch with x >= r: a free minimizer below the requirement means the
+        # served optimum sits at the requirement, where the cost is (just under) P.
+        use_req = np.einsum("mp,nkp->nkm", e, req_x)
+        below = np.any(use < use_req * (1.0 - 1e-12), axis=-1) & allowed
+        at_req = (1.0 - 1e-8) * (prob.penalty + np.einsum("nkm,nkm->nk", use_req, lam_k))
+        psi = np.where(below, np.maximum(psi, at_req), psi)
+        use = np.where(below[..., None], use_req, use)
+        slope = np.where(below[..., None, None], 0.0, slope)
+    psi = np.where(allowed, psi, np.inf)
+    value = np.minimum(prob.penalty, psi).sum(axis=1)
+    value = value - (lam.sum(axis=1) if lam.ndim == 2 else 0.0)
+    return _Dual(lam, psi, use, value, x, slope)
+
+
+def _thresholds(
+    prob: JointProblem,
+    allowed: np.ndarray,
+    req_x: np.ndarray,
+    lam0: np.ndarray,
+    j: int,
+    x0: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-loop price ``t_k`` of resource ``j`` (the other prices fixed at ``lam0``) at
+    which ``psi_k = P_k``: served in the dual iff ``lam_j < t_k``. Newton on the concave
+    increasing ``psi_k(lam_j) - P_k`` (slope ``use_kj``) converges monotonically after at
+    most one step past the root."""
+    lam = np.broadcast_to(lam0[:, None, :], (*prob.shape, lam0.shape[1])).copy()
+    x = x0
+    conv = ~allowed
+    for _ in range(40):
+        # One damped Newton step on x per step on lam: together a Newton method on
+        # (x, lam). The thresholds only order the loops and place the search (the bound is
+        # evaluated exactly at the end), so a loop left unconverged costs no validity.
+        dl = _dual_at(prob, lam, allowed, req_x, x, max_iter=1, halvings=12)
+        x = np.where(allowed[..., None], dl.x, x0)
+        res = dl.psi - prob.penalty
+        cur = lam[..., j]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            new = cur - res / dl.use[..., j]
+        new = np.where(np.isfinite(new), np.maximum(new, 0.25 * cur), cur)
+        conv |= np.abs(new - cur) <= 1e-9 * cur
+        lam[..., j] = np.where(conv, cur, new)
+        if np.all(conv):
+            break
+    return np.where(allowed, lam[..., j], 0.0), x
+
+
+def _maximize_dual(
+    prob: JointProblem, allowed: np.ndarray, req_x: np.ndarray, lam0: np.ndarray
+) -> _Dual:
+    """Maximize the concave dual; every evaluation is a valid bound, the best is kept.
+
+    Along one price (the others fixed), ``d`` is smooth between the loops' thresholds
+    ``t_k`` and has a kink at each; its supergradient ``sum_{t_k > lam} use_k - 1`` decreases
+    in ``lam``. A binary search over the sorted thresholds finds the piece where it changes
+    sign, then Newton (fixed served set) finds the smooth maximum if it lies inside that
+    piece; else the maximum is the kink. With a shared CPU the two prices are searched in
+    turn (twice): coordinate ascent, which may stop short of the joint maximum, but any
+    prices give a bound."""
+    lam = np.maximum(lam0, 1e-300)
+    x0 = np.where(allowed[..., None], req_x, 0.5)
+    m = lam.shape[1]
+    best = None
+    for _ in range(1 if m == 1 else 2):
+        for j in range(m):
+            cur = _maximize_dual_along(prob, allowed, req_x, lam, j, x0)
+            best = cur if best is None else cur.where(cur.value > best.value, best)
+            lam, x0 = best.lam, np.where(allowed[..., None], best.x, x0)
+    return best
+
+
+def _maximize_dual_along(
+    prob: JointProblem,
+    allowed: np.ndarray,
+    req_x: np.ndarray,
+    lam0: np.ndarray,
+    j: int,
+    x0: np.ndarray,
+) -> _Dual:
+    """:func:`_maximize_dual` along price ``j``: returns the dual at the maximizer found,
+    evaluated exactly (converged per-loop minima)."""
+    n, k = prob.shape
+    thr, x_thr = _thresholds(prob, allowed, req_x, lam0, j, x0)
+    order = np.argsort(-np.where(allowed, thr, -np.inf), axis=1)
+    t_sorted = np.take_along_axis(thr, order, axis=1)
+    m = allowed.sum(axis=1)
+    rows = np.arange(n)
+
+    def at(lam_j: np.ndarray, start: np.ndarray, max_iter: int = 3) -> _Dual:
+        lam = lam0.copy()
+        lam[:, j] = np.maximum(lam_j, 1e-300)
+        return _dual_at(prob, lam, allowed, req_x, start, max_iter)
+
+    # Smallest i (largest threshold) with s^-(t_i) >= 0, the loop at t_i counted in.
+    lo = np.zeros(n, dtype=int)
+    hi = m.copy()  # i = m means: no threshold qualifies (every allowed loop served)
+    x_start = x_thr
+    while np.any(lo < hi):
+        mid = np.where(lo < hi, (lo + hi) // 2, np.minimum(lo, m - 1))
+        dl = at(t_sorted[rows, np.maximum(mid, 0)], x_start)
+        x_start = np.where(allowed[..., None], dl.x, x_start)
+        # Counted by rank, not by psi <= P: the loop at its own threshold is included.
+        incl = np.zeros_like(allowed)
+        np.put_along_axis(incl, order, np.arange(k)[None, :] <= mid[:, None], axis=1)
+        s_minus = np.where(incl & allowed, dl.use[..., j], 0.0).sum(axis=1) - 1.0
+        active = lo < hi
+        lo = np.where(active & (s_minus < 0), mid + 1, lo)
+        hi = np.where(active & (s_minus >= 0), mid, hi)
+    # The piece above t_i serves the i loops of larger thresholds: s > 0 at its bottom
+    # means the smooth maximum lies inside it (s < 0 at its top, where the search failed);
+    # else the maximum is the kink t_i. Newton with that served set, kept in the bracket.
+    i = lo
+    fixed = np.zeros_like(allowed)
+    np.put_along_axis(fixed, order, np.arange(k)[None, :] < i[:, None], axis=1)
+    fixed &= allowed
+    lam_lo = np.where(i < m, t_sorted[rows, np.minimum(i, k - 1)], 0.0)
+    lam_hi = np.where(i > 0, t_sorted[rows, np.maximum(i - 1, 0)], lam_lo)
+    lam_c = lam_lo.copy()
+    settled = i == 0
+    for it_ in range(60):
+        dl = at(lam_c, x_start)
+        x_start = np.where(allowed[..., None], dl.x, x_start)
+        s = np.where(fixed, dl.use[..., j], 0.0).sum(axis=1) - 1.0
+        ds = np.where(fixed, dl.slope[..., j, j], 0.0).sum(axis=1)
+        if it_ == 0:
+            settled |= s <= 0  # the kink at t_i (or lam = 0 when everything fits)
+        lam_lo = np.where(s > 0, lam_c, lam_lo)
+        lam_hi = np.where(s < 0, lam_c, lam_hi)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            new = lam_c - s / ds
+        out = ~((new > lam_lo) & (new < lam_hi)) | ~np.isfinite(new)
+        new = np.where(out, 0.5 * (lam_lo + lam_hi), new)
+        settled |= np.abs(new - lam_c) <= 1e-12 * np.maximum(lam_c, 1e-300)
+        settled |= lam_hi - lam_lo <= 1e-11 * lam_hi
+        lam_c = np.where(settled, lam_c, new)
+        if np.all(settled):
+            break
+    return at(lam_c, x_start, 100)
+
+
+# --------------------------------------------------------------------------------------
 # The solver.
 # --------------------------------------------------------------------------------------
 MAX_SUBSETS = 256
@@ -928,31 +1217,31 @@ def _objective(prob: JointProblem, x: np.ndarray, served: np.ndarray) -> tuple[n
 
 
 def _repeat_cells(prob: JointProblem, idx: np.ndarray) -> JointProblem:
-    """The problem restricted to (or repeating) cells ``idx``, for batched sub-solves."""
-    kw = {
-        f: getattr(prob, f)[idx]
-        for f in (
-            "c_ul_hz",
-            "c_dl_hz",
-            "rho",
-            "alpha_cycles_per_bit",
-            "cycle_s",
-            "n_state",
-            "log2_det_a",
-            "lqr_scale",
-            "penalty",
-            "cpu_hz",
-            "bandwidth_hz",
-        )
-    }
-    if prob.dynamic_log_coef is not None:
-        kw["dynamic_log_coef"] = prob.dynamic_log_coef[idx]
-    return replace(prob, **kw)
+    """The problem restricted to (or repeating) cells ``idx``, for batched sub-solves
+    (arrays already validated: rows are copied without a second validation)."""
+    out = object.__new__(JointProblem)
+    for f in fields(JointProblem):
+        v = getattr(prob, f.name)
+        object.__setattr__(out, f.name, v[idx] if isinstance(v, np.ndarray) else v)
+    object.__setattr__(out, "_batched", True)
+    return out
 
 
-ENUMERATE_MAX_K = 8
+ENUMERATE_MAX_K = 4
 """Cells of at most this many loops whose root is not proven optimal are settled by
-enumerating every served set in one batched solve (2^K convex problems)."""
+enumerating every served set in one batched solve (2^K convex problems: cheaper than the
+dual-bounded search at this size); larger ones by the search."""
+
+
+def enumerate_served_sets(prob: JointProblem) -> JointSolution:
+    """The reference of :func:`solve_joint` for small K: every served set of the loops that
+    can beat their penalty (2^K convex problems in one batched solve), the best kept. It
+    shares the convex solver but none of the dual bounds or the search."""
+    with np.errstate(all="ignore"):
+        req = _required_bandwidth(prob, np.ones(prob.shape) if prob.cpu_shared else None)
+        allowed = (req.w < prob.bandwidth_hz[:, None]) & (prob.penalty > 0)
+        x, nu, served, it = _enumerate_served(prob, allowed, None if prob.cpu_shared else req)
+        return _solution(prob, x, nu, served, np.zeros(prob.shape[0]), it)
 
 
 def _enumerate_served(
@@ -1018,6 +1307,29 @@ def _drop_bounds(
     return base, d
 
 
+def _dual_drop_bounds(
+    prob: JointProblem, allowed: np.ndarray, req: _Requirement, nu: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(base, d)`` as in :func:`_drop_bounds`, from the dual at its best price: a solution
+    that gives up the set ``Z`` costs at least ``d(lam) + sum_{j served at lam, in Z}
+    (P_j - psi_j) + sum_{j not served at lam, not in Z} (psi_j - P_j)``, which is
+    ``base + sum_{j in Z} d_j`` with ``d_j = P_j - psi_j`` and ``base = d(lam) +
+    sum_{not served} (psi_j - P_j)`` (every term is a per-loop minimum of the Lagrangian
+    restricted to that loop's choice, so the bound holds at any price)."""
+    b = prob.bandwidth_hz[:, None]
+    parts = [np.where(allowed, req.bu / b, 0.0), np.where(allowed, req.bd / b, 0.0)]
+    if prob.cpu_shared:
+        parts.append(np.ones(prob.shape))
+    req_x = np.stack(parts, axis=-1)
+    lam0 = np.maximum(nu, 1e-12 * np.abs(nu).max(initial=1.0))
+    dual = _maximize_dual(prob, allowed, req_x, lam0)
+    psi = np.where(allowed, dual.psi, np.inf)
+    out = allowed & (psi >= prob.penalty)
+    base = dual.value + np.where(out, psi - prob.penalty, 0.0).sum(axis=1)
+    d = np.where(allowed, prob.penalty - psi, np.inf)
+    return base, d
+
+
 def _branch_and_bound(
     prob: JointProblem,
     allowed: np.ndarray,
@@ -1059,11 +1371,14 @@ def _branch_and_bound(
         heap: list[tuple[float, int, tuple[int, ...]]] = [(root_bound, -1, ())]
         tried = popped = 0
         next_bound = np.inf
+        batch_size = 4
         while heap and not np.isfinite(next_bound):
-            # Pop up to BB_BATCH sets below the incumbent and solve them in one batched
-            # call; the proof is unchanged (the heap's least bound vs the incumbent).
+            # Pop up to batch_size sets below the incumbent and solve them in one batched
+            # call; the proof is unchanged (the heap's least bound vs the incumbent). The
+            # batch grows to BB_BATCH: most cells are settled by their first few sets.
             batch: list[np.ndarray] = []
-            while heap and len(batch) < BB_BATCH:
+            batch_size = min(2 * batch_size, BB_BATCH)
+            while heap and len(batch) < batch_size:
                 bound, last, chosen = heap[0]
                 if (
                     bound >= best[cell] - 1e-12 * abs(best[cell])
@@ -1138,7 +1453,8 @@ def _solve_joint(prob: JointProblem) -> JointSolution:
     # A loop is worth serving iff it beats its penalty with the whole cell (and all the
     # CPU) to itself, i.e. iff its requirement then is below the cell's bandwidth.
     req = req_alone = _required_bandwidth(prob, np.ones(prob.shape) if prob.cpu_shared else None)
-    allowed = req_alone.w < b[:, None]
+    # A loop whose penalty is 0 (e.g. lqr_scale = 0) costs nothing unserved.
+    allowed = (req_alone.w < b[:, None]) & (prob.penalty > 0)
     served = allowed.copy()
     if prob.cpu_shared:
         req = _required_bandwidth(prob, _cpu_share(prob, served))
@@ -1151,7 +1467,7 @@ def _solve_joint(prob: JointProblem) -> JointSolution:
             # Fewer served loops get more CPU each: requirements only drop, all still fit.
             req = _required_bandwidth(prob, _cpu_share(prob, served))
     x, nu, it = _solve_served(prob, served, req)
-    cost, d = _objective(prob, x, served)
+    cost, _ = _objective(prob, x, served)
     gap = np.zeros(n)
     if np.all(np.isfinite(prob.penalty)):
         best = cost.sum(axis=1)
@@ -1165,6 +1481,7 @@ def _solve_joint(prob: JointProblem) -> JointSolution:
         proven = (served == allowed).all(axis=1) & (lowest >= best - 1e-12 * np.abs(best))
         open_cells = np.flatnonzero(~proven)
         if open_cells.size and k <= ENUMERATE_MAX_K:
+            # Few loops: every served set in one batched solve is cheaper than any search.
             xs, nus, ss, it_e = _enumerate_served(
                 _repeat_cells(prob, open_cells),
                 allowed[open_cells],
@@ -1172,13 +1489,27 @@ def _solve_joint(prob: JointProblem) -> JointSolution:
             )
             x[open_cells], nu[open_cells], served[open_cells] = xs, nus, ss
             it += it_e
-            cost, d = _objective(prob, x, served)
         elif open_cells.size:
+            # Best-first search over the served sets that a Lagrangian bound lets through:
+            # the dual at its maximizing price (the tangent bounds above are the dual at the
+            # root's price, far weaker when the served set is in question; kept where better).
+            sub = _repeat_cells(prob, open_cells)
+            base_o, d_o = _dual_drop_bounds(
+                sub, allowed[open_cells], req_alone[open_cells], nu[open_cells]
+            )
+            tangent = (served[open_cells] == allowed[open_cells]).all(axis=1)
+            root_dual = base_o + np.where(np.isfinite(d_o), np.minimum(d_o, 0.0), 0.0).sum(1)
+            root_tan = base[open_cells] + np.where(
+                np.isfinite(d_drop[open_cells]), np.minimum(d_drop[open_cells], 0.0), 0.0
+            ).sum(1)
+            keep = tangent & (root_tan > root_dual)
+            base_o = np.where(keep, base[open_cells], base_o)
+            d_o = np.where(keep[:, None], d_drop[open_cells], d_o)
             xs, nus, ss, gs, it_bb = _branch_and_bound(
-                _repeat_cells(prob, open_cells),
+                sub,
                 allowed[open_cells],
-                base[open_cells],
-                d_drop[open_cells],
+                base_o,
+                d_o,
                 x[open_cells].copy(),
                 nu[open_cells].copy(),
                 served[open_cells].copy(),
@@ -1189,11 +1520,30 @@ def _solve_joint(prob: JointProblem) -> JointSolution:
             x[open_cells], nu[open_cells], served[open_cells] = xs, nus, ss
             gap[open_cells] = gs
             it += it_bb
-            cost, d = _objective(prob, x, served)
+    return _solution(prob, x, nu, served, gap, it)
+
+
+def _solution(
+    prob: JointProblem, x: np.ndarray, nu: np.ndarray, served: np.ndarray, gap, it: int
+) -> JointSolution:
+    """The :class:`JointSolution` of normalized ``x``. A cell that serves no loop (a starved
+    cell: no loop can beat its penalty with the whole cell) costs its penalties whatever it
+    does, so every allocation is optimal there; it gets the equal share of bandwidth (and
+    CPU), each share split by (P3), which is what the env can realize."""
+    n, k = prob.shape
+    starved = ~np.any(served, axis=1)
+    if np.any(starved):
+        x = x.copy()
+        eq = np.full((int(starved.sum()), k), 1.0 / k)
+        sub = _repeat_cells(prob, np.flatnonzero(starved))
+        every = np.ones(eq.shape, dtype=bool)
+        x[starved] = _split_point(sub, every, eq * sub.bandwidth_hz[:, None], eq)
+        nu = np.where(starved[:, None], 0.0, nu)
+    cost, d = _objective(prob, x, served)
     obj = cost.sum(axis=1)
     b = prob.bandwidth_hz[:, None]
     if prob.cpu_shared:
-        cpu = np.where(served, x[..., 2], 0.0) * prob.cpu_hz[:, None]
+        cpu = np.where(served | starved[:, None], x[..., 2], 0.0) * prob.cpu_hz[:, None]
         price_cpu = nu[:, 1] / prob.cpu_hz
     else:
         cpu = prob.cpu_hz.copy()
@@ -1208,7 +1558,7 @@ def _solve_joint(prob: JointProblem) -> JointSolution:
         objective=obj,
         price_bandwidth_per_hz=nu[:, 0] / prob.bandwidth_hz,
         price_cpu_per_hz=price_cpu,
-        optimality_gap=gap,
+        optimality_gap=np.asarray(gap, dtype=float),
         newton_iterations=it,
     )
     if not prob._batched:

@@ -9,10 +9,17 @@ Prints, in one run:
    median over cycles, with the fitted scaling exponent of time against K;
 2. a scipy SLSQP solve of the same problem at K = 8 (the reference of the tests) and the ratio;
 3. the summed excess cost of every scheme on the default scenario over 20 seeds (full
-   horizon), as a table, with JointOptimal's gap.
+   horizon), as a table, with JointOptimal's gap;
+4. congested cells, where the served set is the problem: ``dense`` (K = 16) at 100 and
+   200 kHz, and the default resized to K = 256 and 1024 with half of the bandwidth that
+   serving every loop needs; decision time (median) and the largest certified relative
+   gap ``optimality_gap / objective`` over the cycles.
 
-Targets: K = 1024 in at most 5 ms; time growing no faster than K log K.
-The last line reads ``joint_ms_k1024=<x> exponent=<y> slsqp_ratio_k8=<z>``.
+Targets: K = 1024 in at most 5 ms uncongested; congested at most 10 ms at K = 16 and 50 ms
+at K = 1024, every decision certified (gap <= 1e-6).
+The line ``joint_ms_k1024=<x> exponent=<y> slsqp_ratio_k8=<z>`` gives the uncongested
+figures; the last line reads ``joint_ms_k16_congested=<x> joint_ms_k1024_congested=<y>
+max_rel_gap=<z>`` (K = 16: the slower of 100 and 200 kHz).
 """
 
 from __future__ import annotations
@@ -24,12 +31,16 @@ import gymnasium as gym
 import numpy as np
 from scipy.optimize import minimize
 
-import sc3env  # noqa: F401
-from baselines.joint import JointProblem, _evaluate, solve_joint
+from baselines.joint import (
+    JointProblem,
+    _evaluate,
+    bandwidth_for_task_bits,
+    penalty_task_bits,
+    solve_joint,
+)
 from baselines.schemes import SCHEMES, JointOptimal, read_cell_state
 from evaluation.rollout import run_episode
-
-ENV_ID = "sc3env/MultiLoop-v0"
+from sc3env import ENV_ID
 
 
 def _problem(env: gym.Env) -> JointProblem:
@@ -49,6 +60,42 @@ def decision_times(k: int, cycles: int) -> np.ndarray:
         times.append(time.perf_counter() - t0)
         obs, *_ = env.step(action)
     return np.array(times)
+
+
+def congested_times(
+    scenario: str, k: int | None, bandwidth_hz: float | None, cycles: int, seed: int = 0
+) -> tuple[np.ndarray, float]:
+    """Decision times and the largest relative gap over ``cycles`` cycles of a congested
+    cell: ``bandwidth_hz``, or (None) half of what serving every loop needs at reset."""
+    kw = {"scenario": scenario}
+    if k is not None:
+        kw["n_loops"] = k
+    if bandwidth_hz is None:
+        env = gym.make(ENV_ID, **kw)
+        env.reset(seed=seed)
+        need = float(np.sum(_required_bandwidth_hz(_problem(env))))
+        bandwidth_hz = 0.5 * need
+    env = gym.make(ENV_ID, bandwidth_hz=bandwidth_hz, **kw)
+    scheme = JointOptimal(env)
+    obs, _ = env.reset(seed=seed)
+    scheme.predict(obs)  # warm up
+    times, gaps = [], []
+    for _ in range(cycles):
+        t0 = time.perf_counter()
+        action, _ = scheme.predict(obs)
+        times.append(time.perf_counter() - t0)
+        sol = scheme.last_solution
+        gaps.append(float(sol.optimality_gap[0] / max(float(sol.objective[0]), 1e-300)))
+        obs, *_ = env.step(action)
+    return np.array(times), max(gaps)
+
+
+def _required_bandwidth_hz(prob: JointProblem) -> np.ndarray:
+    """Bandwidth each loop needs to beat its penalty at its own CPU (``inf``: cannot)."""
+    gamma = prob.alpha_cycles_per_bit / (prob.rho * prob.cpu_hz)
+    d_pen = penalty_task_bits(prob.log2_det_a, prob.n_state, prob.lqr_scale, prob.penalty)
+    w = bandwidth_for_task_bits(prob.c_ul_hz, prob.c_dl_hz, prob.rho, gamma, prob.cycle_s, d_pen)
+    return w[np.isfinite(w)]
 
 
 def slsqp_time(k: int) -> tuple[float, float, float]:
@@ -118,6 +165,26 @@ def main(argv: list[str] | None = None) -> int:
     for name, mean, se in rows:
         print(f"| {name} | {mean:.4g} ± {se:.2g} | {100 * (mean / joint - 1):+.1f}% |")
     print(f"joint_ms_k1024={times[-1] * 1e3:.3f} exponent={slope:.2f} slsqp_ratio_k8={ratio:.0f}")
+    print("\nCongested cells (the served set is the problem): median decision time, worst gap")
+    cyc = 5 if args.quick else 20
+    cases = [
+        ("dense K=16 @ 100 kHz", "dense", None, 1e5),
+        ("dense K=16 @ 200 kHz", "dense", None, 2e5),
+        ("default K=256 @ half need", "default", 256, None),
+        ("default K=1024 @ half need", "default", 1024, None),
+    ]
+    med, worst = {}, 0.0
+    for label, sc, k, bw in cases:
+        t, g = congested_times(sc, k, bw, cyc)
+        med[label] = float(np.median(t))
+        worst = max(worst, g)
+        print(f"  {label:28s} {np.median(t) * 1e3:8.2f} ms (max {t.max() * 1e3:7.2f})  gap {g:.1e}")
+    k16 = max(med["dense K=16 @ 100 kHz"], med["dense K=16 @ 200 kHz"])
+    k1024 = med["default K=1024 @ half need"]
+    print(
+        f"joint_ms_k16_congested={k16 * 1e3:.3f} joint_ms_k1024_congested={k1024 * 1e3:.3f} "
+        f"max_rel_gap={worst:.2e}"
+    )
     return 0
 
 

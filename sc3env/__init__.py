@@ -32,8 +32,11 @@ from sc3env.vector import MultiLoopVectorEnv
 
 __version__ = "0.1.0"
 
+ENV_ID = "sc3env/MultiLoop-v0"
+"""The Gymnasium id of the multi-loop env (its one definition; import it, don't retype it)."""
+
 gymnasium.register(
-    id="sc3env/MultiLoop-v0",
+    id=ENV_ID,
     entry_point="sc3env.env:MultiLoopEnv",
     vector_entry_point="sc3env.vector:MultiLoopVectorEnv",
     max_episode_steps=None,  # the env truncates itself at the scenario's horizon
@@ -41,6 +44,7 @@ gymnasium.register(
 )
 
 __all__ = [
+    "ENV_ID",
     "Allocation",
     "LoopConfig",
     "MultiLoopEnv",
