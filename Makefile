@@ -1,6 +1,7 @@
 # sc3env: two commands do everything (see README.md).
-#   make run   reproduce the paper's figures, then compare every scheme and the shipped agent
-#              on held-out seeds (3000000.., disjoint from the agent's training/eval seeds)
+#   make run   reproduce the paper's figures, then compare every scheme and the shipped agents
+#              on held-out seeds (3000000.., disjoint from the agents' training/eval seeds):
+#              stationary, dynamic, delayed CSI, the shared policy at any K, planning bounds
 #   make test  lint + the test suite
 PYTHON ?= python3.11
 VENV   := .venv
@@ -22,11 +23,18 @@ run: $(VENV)/.installed
 	$(PY) evaluate.py paper --out $(OUT)/paper
 	@echo "Paper reproduction written to $(OUT)/paper (summary.md, fig*.png, fig*.csv)"
 	$(PY) evaluate.py compare --scenario default --n-seeds 10 --seed0 3000000 --sweep bandwidth_hz=100e3,200e3,400e3 \
-		--agents $(wildcard agents/trained/*_stationary/model.zip) --out $(OUT)/compare
+		--agents $(wildcard agents/trained/*_stationary) --out $(OUT)/compare
 	@echo "Scheme/agent comparison written to $(OUT)/compare: report $(OUT)/compare/summary.md"
 	$(PY) evaluate.py compare --scenario default --cost-mode dynamic --n-seeds 10 --seed0 3000000 \
-		--agents $(wildcard agents/trained/*_dynamic/model.zip) --out $(OUT)/compare_dynamic
+		--agents $(wildcard agents/trained/*_dynamic) --out $(OUT)/compare_dynamic
 	@echo "Dynamic-mode comparison (vs the myopic JointOptimal) written to $(OUT)/compare_dynamic"
+	$(PY) evaluate.py compare --scenario default --set csi_delay=1 --n-seeds 5 --seed0 3000000 \
+		--schemes JointOptimal CertaintyEquivalent Predictive Stochastic EqualShare --out $(OUT)/compare_delay1
+	@echo "Delayed-CSI comparison (causal schemes vs the oracle) written to $(OUT)/compare_delay1"
+	$(PY) evaluate.py shared-policy --out $(OUT)/shared_policy --n-seeds 5 --n-steps 100
+	@echo "Shared policy at K = 4..32 written to $(OUT)/shared_policy"
+	$(PY) evaluate.py sequential --out $(OUT)/sequential --scenario vehicular --n-seeds 2 --n-steps 100
+	@echo "Planning table (myopic, MPC, clairvoyant bound) written to $(OUT)/sequential"
 
 test: $(VENV)/.installed lint
 	$(PY) -m pytest -n 2 -q

@@ -5,16 +5,25 @@ Subcommands (each module is imported only when its subcommand runs):
 * ``paper``   reproduce the paper's Figs. 2-4 and its quoted numbers
   (:mod:`evaluation.paper`; ``python evaluate.py paper --out DIR``);
 * ``bound``   :mod:`evaluation.bound`;
-* ``compare`` :mod:`evaluation.compare`.
+* ``compare`` :mod:`evaluation.compare`;
+* ``csi``     the value-of-CSI study (:mod:`evaluation.csi_study`);
+* ``sequential`` dynamic mode: myopic vs MPC vs the clairvoyant bound
+  (:mod:`evaluation.sequential`);
+* ``shared-policy`` the parameter-shared policy at any K (:mod:`evaluation.shared_policy`).
 
 Each subcommand parses its own options into its own typed ``Args`` dataclass
 (``python evaluate.py <subcommand> --help``).
+
+Errors: a configuration or argument error (a bad scenario file, loop field, option or agent
+folder) prints one line naming the file, the loop and the field, and exits 2; ``--debug``
+(anywhere on the line) shows the traceback instead. Ctrl-C exits 130.
 """
 
 from __future__ import annotations
 
 import importlib
 import sys
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -34,6 +43,9 @@ SUBCOMMANDS: dict[str, Subcommand] = {
         Subcommand("paper", "evaluation.paper", "reproduce the paper's Figs. 2-4 and numbers"),
         Subcommand("bound", "evaluation.bound", "control-cost bound checks"),
         Subcommand("compare", "evaluation.compare", "compare allocators"),
+        Subcommand("csi", "evaluation.csi_study", "value of CSI: cost vs CSI delay and speed"),
+        Subcommand("sequential", "evaluation.sequential", "planning: myopic, MPC, clairvoyant"),
+        Subcommand("shared-policy", "evaluation.shared_policy", "one shared policy for any K"),
     )
 }
 
@@ -44,24 +56,27 @@ class Args:
 
     command: str
     argv: tuple[str, ...]
+    debug: bool = False
 
 
 def _usage() -> str:
     lines = ["usage: python evaluate.py <subcommand> [options]", "", "subcommands:"]
-    lines += [f"  {s.name:<8} {s.help}" for s in SUBCOMMANDS.values()]
+    lines += [f"  {s.name:<14} {s.help}" for s in SUBCOMMANDS.values()]
     lines.append("\n'python evaluate.py <subcommand> --help' lists a subcommand's options.")
     return "\n".join(lines)
 
 
 def parse_args(argv: Sequence[str]) -> Args:
+    debug = "--debug" in argv
+    argv = [a for a in argv if a != "--debug"]
     if argv and argv[0] in ("-h", "--help"):
         print(_usage())
         raise SystemExit(0)
-    if not argv:
-        raise SystemExit(f"{_usage()}\n\nerror: no subcommand given")
-    if argv[0] not in SUBCOMMANDS:
-        raise SystemExit(f"{_usage()}\n\nerror: unknown subcommand {argv[0]!r}")
-    return Args(command=argv[0], argv=tuple(argv[1:]))
+    if not argv or argv[0] not in SUBCOMMANDS:
+        what = f"unknown subcommand {argv[0]!r}" if argv else "no subcommand given"
+        print(f"{_usage()}\n\nevaluate.py: error: {what}", file=sys.stderr)
+        raise SystemExit(2)
+    return Args(command=argv[0], argv=tuple(argv[1:]), debug=debug)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -78,7 +93,21 @@ def main(argv: Sequence[str] | None = None) -> int:
             )
             return 2
         raise
-    return int(module.main(list(args.argv)) or 0)
+    from evaluation.cli import EXIT_INTERRUPTED, report_error
+
+    if not args.debug:  # warnings as one line each, without the source line
+        warnings.formatwarning = lambda msg, cat, *_a, **_k: f"{cat.__name__}: {msg}\n"
+    try:
+        return int(module.main(list(args.argv)) or 0)
+    except (ValueError, OSError) as exc:  # configuration and argument errors
+        if args.debug:
+            raise
+        return report_error(f"evaluate.py {sub.name}", exc)
+    except KeyboardInterrupt:
+        if args.debug:
+            raise
+        print(f"evaluate.py {sub.name}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

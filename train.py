@@ -7,13 +7,18 @@ every hyperparameter (``--hyper key=value``; dotted keys reach nested dicts, e.g
 ``--hyper policy_kwargs.log_std_init=-2``) on top of ``agents/hyperparams.yaml``. A run
 folder ``OUT/<run_name>`` (``env__exp__seed__time``, CleanRL style) receives:
 
-* ``model.zip``, ``vecnormalize.pkl``, ``config.json`` (args, resolved env kwargs and
-  hyperparameters, seeds, command line, package versions, timings, final results): a
-  folder :func:`agents.load_agent` (and ``evaluate.py compare --agents``) reads;
+* the agent in a format that loads without unpickling (:func:`agents.save_agent`:
+  ``policy.safetensors``, ``agent.json`` with the normalization statistics,
+  ``training_state.pt``, ``manifest.json`` with the files' hashes; SB3's ``model.zip`` for
+  ``trusted=True`` only) and ``config.json`` (args, resolved env kwargs and
+  hyperparameters, seeds, command line, package versions, timings, final results, and
+  ``status``: ``complete`` or ``interrupted``): a folder :func:`agents.load_agent` (and
+  ``evaluate.py compare --agents``) reads;
 * ``best/`` (the best agent on the held-out evaluation seeds), ``checkpoints/ckpt_*``
-  (atomic, resumable with ``--resume``), ``tb/`` (TensorBoard), ``evals.csv`` and
-  ``learning_curve.png`` (the gap to ``JointOptimal`` vs timesteps, the schemes' gaps as
-  horizontal lines).
+  (both published by a folder rename; resumable with ``--resume``), ``tb/`` (TensorBoard,
+  in the env's reward units: ``docs/training.md``), ``evals.csv``, ``results.json`` (strict
+  JSON) and ``learning_curve.png`` (the gap to ``JointOptimal`` vs timesteps, the schemes'
+  gaps as horizontal lines).
 
 Evaluation runs the deterministic policy on fixed held-out seeds (disjoint from the training
 envs' seeds ``seed .. seed + n_envs - 1``) and reports the summed excess cost and its gap to
@@ -22,8 +27,11 @@ end, the final and best agents are also scored on separate *test* seeds (never u
 selection): that is the number to quote.
 
 ``--timesteps`` is the run's total: ``--resume CKPT --timesteps N`` continues a checkpoint's
-count (and its VecNormalize statistics, eval history and, if saved, SAC replay buffer) up
-to ``N``, using the checkpoint's algorithm, env kwargs and hyperparameters; ``--hyper``
+count (and its VecNormalize statistics, optimizer states, eval history and, if saved, SAC
+replay buffer) up to ``N``, from the safe files only (``--trusted-resume`` for an old
+pickle-based checkpoint), using the checkpoint's algorithm, env kwargs and hyperparameters
+(an ``--algo``, ``--scenario``, ``--cost-mode``, ``--seed`` or ``--env`` that differs from
+them is refused); ``--hyper``
 overrides on resume change them for the rest of the run (a fine-tuning stage: e.g.
 ``--hyper reward_transform=none --hyper learning_rate=lin_1e-4``; a new training reward
 restarts the reward-scale statistics; ``policy_kwargs`` and ``structure`` cannot change).
@@ -31,7 +39,13 @@ restarts the reward-scale statistics; ``policy_kwargs`` and ``structure`` cannot
 ``--structure requirement`` (the default for PPO in stationary mode, from the hyperparameter
 file) trains through :mod:`agents.structured`: each loop first gets the bandwidth it needs
 to beat its penalty, computed from the observed gains, and the policy splits the rest; it is
-recorded in ``config.json`` and restored by :func:`agents.load_agent`.
+recorded in ``config.json`` and restored by :func:`agents.load_agent`. It needs per-loop CPUs
+and closed-form times: other setups stop before any scoring, saying to use ``none``.
+
+Errors in the arguments or the configuration print one line naming the flag, file or field
+and exit with status 2 (no run folder is left); ``--debug`` shows the traceback. Ctrl-C or
+SIGTERM: training stops after the current step, a checkpoint and the run's model are saved
+labelled ``interrupted``, the workers are closed, exit status 130.
 """
 
 from __future__ import annotations
@@ -116,13 +130,18 @@ class Args:
     save_replay_buffer: bool = False
     """also checkpoint an off-policy algorithm's replay buffer (large)"""
     resume: str = ""
-    """checkpoint (or run) folder to continue from"""
+    """checkpoint (or run) folder to continue from (safe format: nothing is unpickled)"""
+    trusted_resume: bool = False
+    """resume from an old pickle-based checkpoint (SB3 ``model.zip``, ``vecnormalize.pkl``):
+    unpickling runs code from the files, so only for checkpoints you made yourself"""
     progress_bar: bool = True
     """show a progress bar"""
     tensorboard: bool = True
     """write TensorBoard logs to RUN/tb"""
     verbose: int = 1
     """0: quiet; 1: one line per evaluation"""
+    debug: bool = False
+    """show the traceback of a configuration or argument error (default: one line, exit 2)"""
 
 
 # -- argparse from the dataclass -----------------------------------------------------------
@@ -173,6 +192,26 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def explicit_flags(argv: list[str]) -> set[str]:
+    """The :class:`Args` fields given on the command line (not left at their default)."""
+    parser = build_parser()
+    for action in parser._actions:
+        action.default = argparse.SUPPRESS
+    ns, _ = parser.parse_known_args(argv)
+    return set(vars(ns))
+
+
+def check_run_name(name: str) -> None:
+    """A run name is one folder name inside ``--out``: no separators, no ``..``."""
+    if not name:
+        return
+    if name in (".", "..") or "/" in name or "\\" in name or os.sep in name or "\0" in name:
+        raise ValueError(
+            f"--run-name must be a single folder name inside --out, got {name!r} "
+            "(use --out to choose where runs go)"
+        )
+
+
 def parse_args(argv: list[str] | None = None) -> Args:
     ns = vars(build_parser().parse_args(argv))
     values = {}
@@ -211,18 +250,35 @@ def _yaml_value(text: str) -> Any:
 
 
 def validate(args: Args) -> None:
+    """Every argument checked before any work (``ValueError`` naming the flag)."""
     from agents.factory import ALGOS
+    from baselines.schemes import SCHEMES
 
     if args.algo not in ALGOS:
         raise ValueError(f"--algo must be one of {sorted(ALGOS)}, got {args.algo!r}")
     if args.vec_env not in ("subproc", "dummy"):
         raise ValueError(f"--vec-env must be subproc or dummy, got {args.vec_env!r}")
-    if args.timesteps < 0 or args.eval_freq < 0 or args.checkpoint_freq < 0:
-        raise ValueError("--timesteps, --eval-freq and --checkpoint-freq must be >= 0")
+    for flag in ("timesteps", "eval_freq", "checkpoint_freq", "eval_steps", "n_envs"):
+        if getattr(args, flag) < 0:
+            name = "--" + flag.replace("_", "-")
+            raise ValueError(f"{name} must be >= 0, got {getattr(args, flag)}")
+    if args.keep_checkpoints < 1:
+        raise ValueError(
+            f"--keep-checkpoints must be >= 1 (0 would delete every checkpoint, the one written "
+            f"on interrupt too), got {args.keep_checkpoints}"
+        )
+    if args.torch_threads < 1:
+        raise ValueError(f"--torch-threads must be >= 1, got {args.torch_threads}")
     if not args.eval_seeds:
         raise ValueError("--eval-seeds must name at least one seed")
+    if not args.test_seeds:
+        raise ValueError("--test-seeds must name at least one seed (the final score)")
     if "JointOptimal" not in args.baselines:
         raise ValueError("--baselines must include JointOptimal (the gap's reference)")
+    unknown = [b for b in args.baselines if b not in SCHEMES]
+    if unknown:
+        raise ValueError(f"--baselines: unknown scheme(s) {unknown}; known: {sorted(SCHEMES)}")
+    check_run_name(args.run_name)
     parse_pairs(args.env, "env")
     parse_pairs(args.hyper, "hyper")
     from agents.structured import STRUCTURES
@@ -251,56 +307,226 @@ def git_commit() -> str:
 
 
 def _resume_folder(path: str) -> Path:
-    """A checkpoint folder, a ``model.zip`` (its folder), or a run folder (its newest
-    checkpoint, else its final model)."""
+    """A checkpoint folder, a file in it (``model.zip``, ``manifest.json``, ...), or a run
+    folder (its newest checkpoint, else its final model)."""
     folder = Path(path)
-    if folder.name == "model.zip":  # that very model
+    if folder.is_file():  # that very agent
         return folder.parent
     ckpts = sorted((folder / "checkpoints").glob("ckpt_*"))
     if ckpts:
         return ckpts[-1]
-    if (folder / "model.zip").exists():
+    if (folder / "config.json").exists():
         return folder
-    raise FileNotFoundError(f"--resume: no model.zip or checkpoints in {path}")
+    raise FileNotFoundError(f"--resume: no checkpoint or saved agent in {path}")
 
 
-def _raise_interrupt(signum: int, frame: Any) -> None:
-    raise KeyboardInterrupt
+class ConfigError(ValueError):
+    """A configuration or argument error: one line, exit status 2 (``--debug``: traceback)."""
+
+
+class _Stop:
+    """SIGINT/SIGTERM: while training, stop after the current step (the callback returns
+    False, so no worker is cut off mid-message); in any other phase, or on a second signal,
+    ``KeyboardInterrupt``."""
+
+    def __init__(self) -> None:
+        import threading
+
+        self.training = False
+        self.requested = False
+        self.main_thread = threading.current_thread() is threading.main_thread()
+
+    def __call__(self, signum: int, frame: Any) -> None:
+        if self.training and not self.requested:
+            self.requested = True
+            print("[train.py] stopping after this step (again to abort now)", file=sys.stderr)
+            return
+        raise KeyboardInterrupt
+
+
+def _finite(value: Any) -> Any:
+    """``value`` with every NaN/inf float replaced by ``None``: results stay valid JSON."""
+    import math
+
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    return value
+
+
+def _json(value: Any) -> str:
+    return json.dumps(_finite(value), indent=2, default=str, allow_nan=False)
+
+
+def _check_env(env_kwargs: dict[str, Any]) -> None:
+    """Build the env once (cheap): a bad scenario or env kwarg fails before any scoring."""
+    import gymnasium as gym
+
+    import sc3env  # noqa: F401
+    from agents.factory import ENV_ID
+
+    scenario = str(env_kwargs.get("scenario", ""))
+    try:
+        gym.make(ENV_ID, **env_kwargs).close()
+    except (ValueError, TypeError, OSError) as exc:
+        text = " ".join(str(exc).split())
+        where = f"scenario {scenario}: " if Path(scenario).suffix and scenario not in text else ""
+        raise ConfigError(f"{where}{text}") from exc
+
+
+def _check_structure(hyper: dict[str, Any], env_kwargs: dict[str, Any]) -> None:
+    """A structure that cannot handle the setup fails now, saying what to use instead."""
+    from agents.structured import structure_map
+
+    name = hyper.get("structure")
+    try:
+        structure_map(name, env_kwargs, hyper.get("structure_kwargs"))
+    except ValueError as exc:
+        raise ConfigError(
+            f"structure {name!r} cannot train on this setup: {exc}; use --structure none "
+            "(the plain action map handles a shared CPU and time control)"
+        ) from exc
+
+
+def _different(given: Any, recorded: Any) -> bool:
+    return json.dumps(given, sort_keys=True, default=str) != json.dumps(
+        recorded, sort_keys=True, default=str
+    )
+
+
+def _check_resume_flags(args: Args, given: set[str], previous: dict[str, Any]) -> None:
+    """``--resume`` continues the checkpoint's run: a flag that names another algorithm,
+    env or seed would be ignored, so it is refused."""
+    rec_env = dict(previous.get("env_kwargs", {}))
+    checks = {
+        "algo": (args.algo, previous.get("algo")),
+        "scenario": (args.scenario, rec_env.get("scenario")),
+        "cost_mode": (args.cost_mode, rec_env.get("cost_mode")),
+        "seed": (args.seed, previous.get("seed")),
+    }
+    for flag, (value, recorded) in checks.items():
+        if flag in given and _different(value, recorded):
+            raise ConfigError(
+                f"--resume continues the checkpoint's run, whose {flag} is {recorded!r}: "
+                f"--{flag.replace('_', '-')} {value!r} would be ignored (drop it, or start a "
+                "new run without --resume)"
+            )
+    if "env" in given:
+        env = parse_pairs(args.env, "env")
+        changed = [k for k, v in env.items() if _different(v, rec_env.get(k))]
+        if changed:
+            raise ConfigError(
+                f"--resume keeps the checkpoint's env kwargs: --env {', '.join(changed)} "
+                "differs from them (drop it, or start a new run)"
+            )
+    if "hyperparams_file" in given:
+        raise ConfigError(
+            "--resume keeps the checkpoint's hyperparameters: use --hyper KEY=VALUE to change "
+            "one, not --hyperparams-file"
+        )
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = parse_args(argv)
+    """The CLI: configuration and argument errors print one line and return 2 (``--debug``:
+    the traceback); Ctrl-C/SIGTERM return 130 after saving what was trained."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    debug = "--debug" in argv
+    try:
+        args = parse_args(argv)
+        return run(args, argv)
+    except KeyboardInterrupt:
+        if debug:
+            raise
+        print("train.py: interrupted before training started (nothing to save)", file=sys.stderr)
+        return 130
+    except (ValueError, OSError, KeyError) as exc:
+        if debug:
+            raise
+        text = " ".join(str(exc).split()) or type(exc).__name__
+        if isinstance(exc, KeyError):
+            text = f"missing field {text}"
+        print(f"train.py: error: {text}", file=sys.stderr)
+        return 2
+
+
+def run(args: Args, argv: list[str]) -> int:
+    """One training run (see the module docstring); signals as :class:`_Stop` says."""
+    stop = _Stop()
+    handlers = {}
+    if stop.main_thread:  # signals reach the main thread only
+        handlers = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        return _run(args, argv, stop)
+    finally:
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
+
+
+def _prune_failed(run_dir: Path) -> None:
+    """A run that failed before saving anything leaves no folder behind."""
+    import shutil
+
+    keep = ("checkpoints", "best", "manifest.json")
+    if run_dir.exists() and not any((run_dir / name).exists() for name in keep):
+        shutil.rmtree(run_dir, ignore_errors=True)
+
+
+def _run(args: Args, argv: list[str], stop: _Stop) -> int:
     import torch
     from stable_baselines3.common.vec_env import VecNormalize
 
     from agents.callbacks import (
         REFERENCE,
+        REPLAY_BUFFER,
         HeldOutEval,
         current_agent,
         evaluate_policy_cost,
+        load_replay_buffer_npz,
         plot_learning_curve,
         read_eval_csv,
+        relative_gap,
         scheme_costs,
     )
     from agents.factory import (
         ALGOS,
         ENV_ID,
+        AgentFormatError,
         apply_overrides,
         atomic_write_text,
+        load_agent,
         load_hyperparams,
+        load_policy_weights,
+        load_training_state,
         make_model,
         make_vec_env,
+        read_agent_record,
         resolve_algo_kwargs,
+        restore_normalization,
         save_agent,
     )
 
+    given = explicit_flags(argv)
     torch.set_num_threads(max(1, args.torch_threads))
     started = time.time()
-
     resume_from: Path | None = _resume_folder(args.resume) if args.resume else None
     previous: dict[str, Any] = {}
+    record: dict[str, Any] = {}
     if resume_from is not None:
-        previous = json.loads((resume_from / "config.json").read_text())
+        if args.trusted_resume:
+            previous = json.loads((resume_from / "config.json").read_text())
+        else:
+            try:
+                record = read_agent_record(resume_from, resume=True)
+            except AgentFormatError as exc:
+                raise ConfigError(
+                    f"--resume: {exc} (pass --trusted-resume only for a pickle-based "
+                    "checkpoint you made yourself: loading it runs code from its files)"
+                ) from None
+            previous = record["config"]
+        _check_resume_flags(args, given, previous)
         algo = str(previous["algo"])
         env_kwargs = dict(previous["env_kwargs"])
         overrides = parse_pairs(args.hyper, "hyper")
@@ -308,10 +534,11 @@ def main(argv: list[str] | None = None) -> int:
             overrides["structure"] = args.structure
         hyper = apply_overrides(dict(previous["hyperparams"]), overrides)
         before = previous["hyperparams"]
-        for key in ("structure", "structure_kwargs"):
-            if key in overrides and hyper.get(key) != before.get(key):
-                raise ValueError(
-                    f"--resume: {key} cannot change (the policy's spaces depend on it)"
+        for key in ("structure", "structure_kwargs", "policy_kwargs"):
+            changed = any(k == key or k.startswith(key + ".") for k in overrides)
+            if changed and hyper.get(key) != before.get(key):
+                raise ConfigError(
+                    f"--resume: {key} cannot change (the policy's spaces and layers depend on it)"
                 )
         seed = int(previous["seed"])
     else:
@@ -341,191 +568,264 @@ def main(argv: list[str] | None = None) -> int:
     hyper["n_envs"] = n_envs
     reward_transform = str(hyper.get("reward_transform", "none"))
     if reward_transform != "none" and env_kwargs.get("cost_mode") != "stationary":
-        raise ValueError("reward_transform is only valid in stationary mode (a bandit)")
+        raise ConfigError(
+            "reward_transform is only valid in stationary mode (a bandit); use "
+            "--hyper reward_transform=none"
+        )
     train_seeds = set(range(seed, seed + n_envs))
     if train_seeds & set(args.eval_seeds) or train_seeds & set(args.test_seeds):
-        raise ValueError("evaluation/test seeds overlap the training envs' seeds")
+        raise ConfigError("evaluation/test seeds overlap the training envs' seeds")
+    # Before any scoring: the env, the structure and the algorithm's kwargs must hold.
+    _check_env(env_kwargs)
+    _check_structure(hyper, env_kwargs)
+    resolve_algo_kwargs(hyper)
 
     exp = args.exp_name or f"{algo}_{Path(str(env_kwargs['scenario'])).stem}_" + str(
         env_kwargs["cost_mode"]
     )
     run_name = args.run_name or f"{ENV_SHORT}__{exp}__{seed}__{int(started)}"
-    run_dir = Path(args.out) / run_name
+    check_run_name(run_name)
+    out = Path(args.out)
+    run_dir = out / run_name
+    if run_dir.resolve().parent != out.resolve():
+        raise ConfigError(f"--run-name {run_name!r} would leave --out {args.out}")
+    created = not run_dir.exists()
     run_dir.mkdir(parents=True, exist_ok=True)
-    eval_steps = args.eval_steps or None
-    command = shlex.join([sys.executable, "train.py", *(sys.argv[1:] if argv is None else argv)])
+    try:
+        eval_steps = args.eval_steps or None
+        command = shlex.join([sys.executable, "train.py", *argv])
 
-    # The schemes on the held-out seeds, once (cached on disk under OUT).
-    t_base = time.perf_counter()
-    cache = Path(args.out) / ".scheme_cache"
-    baselines = scheme_costs(args.baselines, env_kwargs, args.eval_seeds, eval_steps, cache)
-    baseline_s = time.perf_counter() - t_base
-    if args.verbose:
-        text = ", ".join(f"{k} {v:.4g}" for k, v in baselines.items())
-        print(f"[{run_name}] schemes on eval seeds: {text} ({baseline_s:.1f}s)", flush=True)
+        # The schemes on the held-out seeds, once (cached under OUT, keyed by content).
+        t_base = time.perf_counter()
+        cache = Path(args.out) / ".scheme_cache"
+        baselines = scheme_costs(args.baselines, env_kwargs, args.eval_seeds, eval_steps, cache)
+        relative_gap(baselines[REFERENCE], baselines[REFERENCE])  # a reference that divides
+        baseline_s = time.perf_counter() - t_base
+        if args.verbose:
+            text = ", ".join(f"{k} {v:.4g}" for k, v in baselines.items())
+            print(f"[{run_name}] schemes on eval seeds: {text} ({baseline_s:.1f}s)", flush=True)
 
-    venv = make_vec_env(
-        env_kwargs,
-        n_envs=n_envs,
-        seed=seed,
-        subprocess=args.vec_env == "subproc" and n_envs > 1,
-        normalize=None,
-        reward_transform=reward_transform,
-        structure=hyper.get("structure"),
-        structure_kwargs=hyper.get("structure_kwargs"),
-    )
-    norm = dict(hyper.get("normalize") or {}) or None
-    if norm is not None and "gamma" in hyper:
-        # Reward scaling follows the algorithm's discount (gamma = 0: per-step rewards).
-        norm.setdefault("gamma", float(hyper["gamma"]))
-    history: list[dict[str, float]] = []
-    start_timesteps = 0
-    if resume_from is not None:
-        if (resume_from / "vecnormalize.pkl").exists():
-            venv = VecNormalize.load(str(resume_from / "vecnormalize.pkl"), venv)
-            venv.training = True
-            if "reward_transform" in overrides or "gamma" in overrides:
+        base_venv = make_vec_env(
+            env_kwargs,
+            n_envs=n_envs,
+            seed=seed,
+            subprocess=args.vec_env == "subproc" and n_envs > 1,
+            normalize=None,
+            reward_transform=reward_transform,
+            structure=hyper.get("structure"),
+            structure_kwargs=hyper.get("structure_kwargs"),
+        )
+    except BaseException:
+        if created:
+            _prune_failed(run_dir)
+        raise
+    venv = base_venv
+    try:
+        norm = dict(hyper.get("normalize") or {}) or None
+        if norm is not None and "gamma" in hyper:
+            # Reward scaling follows the algorithm's discount (gamma = 0: per-step rewards).
+            norm.setdefault("gamma", float(hyper["gamma"]))
+        history: list[dict[str, float]] = []
+        start_timesteps = 0
+        tb = str(run_dir / "tb") if args.tensorboard else None
+        new_reward = "reward_transform" in overrides or "gamma" in overrides
+        if resume_from is not None and args.trusted_resume:
+            # The old pickle-based path (explicitly trusted): SB3's own loaders.
+            if (resume_from / "vecnormalize.pkl").exists():
+                venv = VecNormalize.load(str(resume_from / "vecnormalize.pkl"), venv)
+                venv.training = True
+            elif norm:
+                venv = VecNormalize(venv, **norm)
+            custom = {
+                k: v
+                for k, v in resolve_algo_kwargs(hyper).items()
+                if k in overrides and k != "policy_kwargs"
+            }
+            model = ALGOS[algo].load(
+                resume_from / "model.zip",
+                env=venv,
+                device=args.device,
+                tensorboard_log=tb,
+                custom_objects=custom or None,
+            )
+            if (resume_from / "replay_buffer.pkl").exists() and hasattr(
+                model, "load_replay_buffer"
+            ):
+                model.load_replay_buffer(resume_from / "replay_buffer.pkl")
+        elif resume_from is not None:
+            # The safe path: the model rebuilt from the recorded hyperparameters, then the
+            # weights (safetensors), optimizer states (weights_only) and statistics (JSON).
+            saved_norm = record.get("normalization")
+            if saved_norm is not None:
+                venv = restore_normalization(VecNormalize(venv, **(norm or {})), saved_norm)
+                venv.training = True
+            elif norm:
+                venv = VecNormalize(venv, **norm)
+            model = make_model(algo, venv, hyper, seed=seed, tensorboard_log=tb, device=args.device)
+            load_policy_weights(model, resume_from)
+            load_training_state(model, resume_from)
+            counters = record.get("counters", {})
+            model.num_timesteps = int(counters.get("num_timesteps", 0))
+            model._n_updates = int(counters.get("n_updates", 0))
+            if hasattr(model, "_episode_num"):
+                model._episode_num = int(counters.get("episode_num", 0))
+            buffer = getattr(model, "replay_buffer", None)
+            if buffer is not None and (resume_from / REPLAY_BUFFER).exists():
+                load_replay_buffer_npz(buffer, resume_from / REPLAY_BUFFER)
+        else:
+            if norm:
+                venv = VecNormalize(venv, **norm)
+            model = make_model(algo, venv, hyper, seed=seed, tensorboard_log=tb, device=args.device)
+        if resume_from is not None:
+            if new_reward and isinstance(venv, VecNormalize):
                 # Another training reward: its scale is learnt afresh.
                 venv.ret_rms = type(venv.ret_rms)(shape=())
                 venv.gamma = float(hyper.get("gamma", venv.gamma))
-        elif norm:
-            venv = VecNormalize(venv, **norm)
-        # --hyper on resume: the algorithm's own values replace the checkpoint's.
-        custom = {
-            k: v
-            for k, v in resolve_algo_kwargs(hyper).items()
-            if k in overrides and k != "policy_kwargs"
-        }
-        model = ALGOS[algo].load(
-            resume_from / "model.zip",
-            env=venv,
-            device=args.device,
-            tensorboard_log=str(run_dir / "tb") if args.tensorboard else None,
-            custom_objects=custom or None,
-        )
-        if (resume_from / "replay_buffer.pkl").exists() and hasattr(model, "load_replay_buffer"):
-            model.load_replay_buffer(resume_from / "replay_buffer.pkl")
-        if (resume_from / "evals.csv").exists():
-            history = read_eval_csv(resume_from / "evals.csv")
-        start_timesteps = int(model.num_timesteps)
-    else:
-        if norm:
-            venv = VecNormalize(venv, **norm)
-        model = make_model(
-            algo,
-            venv,
-            hyper,
-            seed=seed,
-            tensorboard_log=str(run_dir / "tb") if args.tensorboard else None,
-            device=args.device,
-        )
+            if (resume_from / "evals.csv").exists():
+                history = read_eval_csv(resume_from / "evals.csv")
+            start_timesteps = int(model.num_timesteps)
+        status: dict[str, Any] = {"status": "running"}
 
-    def config(**extra: Any) -> dict[str, Any]:
-        return {
-            "run_name": run_name,
-            "algo": algo,
-            "env_id": ENV_ID,
-            "env_kwargs": env_kwargs,
-            "hyperparams": hyper,
-            "seed": seed,
-            "train_env_seeds": sorted(train_seeds),
-            "eval_seeds": list(args.eval_seeds),
-            "test_seeds": list(args.test_seeds),
-            "eval_steps": eval_steps,
-            "args": dataclasses.asdict(args),
-            "command": command,
-            "cwd": os.getcwd(),
-            "versions": package_versions(),
-            "git_commit": git_commit(),
-            "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count()},
-            "resumed_from": str(resume_from) if resume_from else None,
-            "baselines_eval": baselines,
-            "num_timesteps": int(model.num_timesteps),
-            **previous.get("lineage", {}),
-            **extra,
-        }
+        def config(**extra: Any) -> dict[str, Any]:
+            return _finite(
+                {
+                    "run_name": run_name,
+                    "algo": algo,
+                    "env_id": ENV_ID,
+                    "env_kwargs": env_kwargs,
+                    "hyperparams": hyper,
+                    "seed": seed,
+                    "train_env_seeds": sorted(train_seeds),
+                    "eval_seeds": list(args.eval_seeds),
+                    "test_seeds": list(args.test_seeds),
+                    "eval_steps": eval_steps,
+                    "args": dataclasses.asdict(args),
+                    "command": command,
+                    "cwd": os.getcwd(),
+                    "versions": package_versions(),
+                    "git_commit": git_commit(),
+                    "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count()},
+                    "resumed_from": str(resume_from) if resume_from else None,
+                    "baselines_eval": baselines,
+                    "num_timesteps": int(model.num_timesteps),
+                    **previous.get("lineage", {}),
+                    **status,
+                    **extra,
+                }
+            )
 
-    callback = HeldOutEval(
-        run_dir=run_dir,
-        env_kwargs=env_kwargs,
-        seeds=args.eval_seeds,
-        n_steps=eval_steps,
-        baselines=baselines,
-        config=config,
-        eval_freq=args.eval_freq or max(args.timesteps, 1),
-        checkpoint_freq=args.checkpoint_freq,
-        keep_checkpoints=args.keep_checkpoints,
-        history=history,
-        save_replay_buffer=args.save_replay_buffer,
-        verbose=args.verbose,
-    )
-    remaining = max(0, args.timesteps - start_timesteps)
-    t_train = time.perf_counter()
-    # SIGTERM ends the run like Ctrl-C: a checkpoint to resume from, workers closed.
-    previous_handler = signal.signal(signal.SIGTERM, _raise_interrupt)
-    try:
-        model.learn(
-            total_timesteps=remaining,
-            callback=callback,
-            progress_bar=args.progress_bar,
-            reset_num_timesteps=resume_from is None,
-            tb_log_name="run",
+        callback = HeldOutEval(
+            run_dir=run_dir,
+            env_kwargs=env_kwargs,
+            seeds=args.eval_seeds,
+            n_steps=eval_steps,
+            baselines=baselines,
+            config=config,
+            eval_freq=args.eval_freq or max(args.timesteps, 1),
+            checkpoint_freq=args.checkpoint_freq,
+            keep_checkpoints=args.keep_checkpoints,
+            history=history,
+            save_replay_buffer=args.save_replay_buffer,
+            verbose=args.verbose,
+            should_stop=lambda: stop.requested,
         )
-    except KeyboardInterrupt:
-        folder = callback.checkpoint()
-        print(f"[{run_name}] interrupted at {model.num_timesteps}; checkpoint {folder}")
-        venv.close()
-        return 130
+        remaining = max(0, args.timesteps - start_timesteps)
+        t_train = time.perf_counter()
+        results: dict[str, Any] = {"status": "running"}
+
+        def interrupted(phase: str) -> int:
+            if stop.main_thread:
+                # Saving is not interrupted again: the saved folders stay whole.
+                signal.signal(signal.SIGINT, signal.SIG_IGN)
+                signal.signal(signal.SIGTERM, signal.SIG_IGN)
+            status.update(status="interrupted", interrupted_in=phase)
+            results.update(status="interrupted", interrupted_in=phase)
+            results["timesteps_this_run"] = int(model.num_timesteps - start_timesteps)
+            folder = callback.checkpoint()
+            save_agent(run_dir, model, config(results=results), venv)
+            atomic_write_text(run_dir / "results.json", _json(results))
+            print(
+                f"[{run_name}] interrupted ({phase}) at {model.num_timesteps} timesteps; "
+                f"model (labelled interrupted) in {run_dir}, checkpoint {folder}",
+                file=sys.stderr,
+                flush=True,
+            )
+            return 130
+
+        stop.training = True
+        try:
+            model.learn(
+                total_timesteps=remaining,
+                callback=callback,
+                progress_bar=args.progress_bar,
+                reset_num_timesteps=resume_from is None,
+                tb_log_name="run",
+            )
+        except KeyboardInterrupt:
+            stop.training = False
+            return interrupted("training")
+        stop.training = False
+        if stop.requested:
+            return interrupted("training")
+        train_s = time.perf_counter() - t_train
+        try:
+            if not callback.rows or callback.rows[-1]["timesteps"] < model.num_timesteps:
+                callback.evaluate()
+            final_eval = callback.rows[-1]
+
+            # Test seeds: the final and the best agent, plus the reference on the same traces.
+            test_steps = eval_steps
+            test_base = scheme_costs(args.baselines, env_kwargs, args.test_seeds, test_steps, cache)
+            ref = test_base[REFERENCE]
+            final_agent = current_agent(model, venv, config())
+            final_test = evaluate_policy_cost(
+                lambda env: final_agent, env_kwargs, args.test_seeds, test_steps
+            ).cost
+            results.update(
+                {
+                    "status": "complete",
+                    "train_wall_s": round(train_s, 1),
+                    "total_wall_s": round(time.time() - started, 1),
+                    "baseline_eval_s": round(baseline_s, 1),
+                    "timesteps_this_run": int(model.num_timesteps - start_timesteps),
+                    "final_eval": final_eval,
+                    "test": {
+                        "schemes": test_base,
+                        "final_cost": final_test,
+                        "final_gap": relative_gap(final_test, ref),
+                    },
+                }
+            )
+            if (run_dir / "best" / "manifest.json").exists():
+                best = load_agent(run_dir / "best")
+                best_test = evaluate_policy_cost(
+                    lambda env: best, env_kwargs, args.test_seeds, test_steps
+                )
+                results["test"]["best_cost"] = best_test.cost
+                results["test"]["best_gap"] = relative_gap(best_test.cost, ref)
+        except KeyboardInterrupt:
+            return interrupted("test phase")
+        status["status"] = "complete"
+        save_agent(run_dir, model, config(results=results), venv)
+        plot_learning_curve(
+            callback.rows, baselines, run_dir / "learning_curve.png", title=run_name
+        )
+        atomic_write_text(run_dir / "results.json", _json(results))
+        if args.verbose:
+            t = results["test"]
+            print(
+                f"[{run_name}] {model.num_timesteps} timesteps, train {train_s:.0f}s; test seeds: "
+                f"final {t['final_cost']:.4f} (gap {100 * t['final_gap']:+.2f}%), "
+                f"{REFERENCE} {ref:.4f}; saved to {run_dir}",
+                flush=True,
+            )
+        return 0
     except BaseException:
-        venv.close()
+        if created:
+            _prune_failed(run_dir)
         raise
     finally:
-        signal.signal(signal.SIGTERM, previous_handler)
-    train_s = time.perf_counter() - t_train
-    if not callback.rows or callback.rows[-1]["timesteps"] < model.num_timesteps:
-        callback.evaluate()
-    final_eval = callback.rows[-1]
-
-    # Test seeds: the final and the best agent, plus the reference on the same traces.
-    test_steps = eval_steps
-    test_base = scheme_costs(args.baselines, env_kwargs, args.test_seeds, test_steps, cache)
-    ref = test_base[REFERENCE]
-    final_agent = current_agent(model, venv, config())
-    final_test = evaluate_policy_cost(
-        lambda env: final_agent, env_kwargs, args.test_seeds, test_steps
-    ).cost
-    results: dict[str, Any] = {
-        "train_wall_s": round(train_s, 1),
-        "total_wall_s": round(time.time() - started, 1),
-        "baseline_eval_s": round(baseline_s, 1),
-        "timesteps_this_run": int(model.num_timesteps - start_timesteps),
-        "final_eval": final_eval,
-        "test": {
-            "schemes": test_base,
-            "final_cost": final_test,
-            "final_gap": (final_test - ref) / ref,
-        },
-    }
-    if (run_dir / "best" / "model.zip").exists():
-        from agents.factory import load_agent
-
-        best = load_agent(run_dir / "best")
-        best_test = evaluate_policy_cost(lambda env: best, env_kwargs, args.test_seeds, test_steps)
-        results["test"]["best_cost"] = best_test.cost
-        results["test"]["best_gap"] = (best_test.cost - ref) / ref
-    save_agent(run_dir, model, config(results=results), venv)
-    plot_learning_curve(callback.rows, baselines, run_dir / "learning_curve.png", title=run_name)
-    atomic_write_text(run_dir / "results.json", json.dumps(results, indent=2, default=str))
-    if args.verbose:
-        t = results["test"]
-        print(
-            f"[{run_name}] {model.num_timesteps} timesteps, train {train_s:.0f}s; test seeds: "
-            f"final {t['final_cost']:.4f} (gap {100 * t['final_gap']:+.2f}%), "
-            f"{REFERENCE} {ref:.4f}; saved to {run_dir}",
-            flush=True,
-        )
-    venv.close()
-    return 0
+        base_venv.close()
 
 
 if __name__ == "__main__":

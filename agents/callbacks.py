@@ -4,12 +4,19 @@ a learning-curve PNG and atomic checkpoints.
 
 Every policy runs on ``reset(seed=s)`` for the same seeds ``s`` (common random numbers: the
 channel trace depends on the seed only), so the gap is paired. The schemes' costs on those
-seeds are computed once per run (and cached on disk, keyed by env kwargs, seeds and steps).
+seeds are computed once per run (and cached on disk, keyed by content: the env kwargs, the
+resolved scenario, seeds, steps and code version).
+
+TensorBoard units: ``eval/env_reward_per_cycle`` and ``rollout/env_reward_per_cycle`` are the
+env's reward, ``-sum_k excess_k / K`` per cycle; ``eval/summed_excess_cost`` is
+``sum_k excess_k`` (mean over cycles and seeds: ``-K`` times the former); SB3's own
+``rollout/ep_rew_mean`` is an episode's sum of the env's reward (horizon times per cycle).
 """
 
 from __future__ import annotations
 
 import csv
+import dataclasses
 import hashlib
 import io
 import json
@@ -17,6 +24,7 @@ import os
 import shutil
 import tempfile
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,15 +34,26 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
-from agents.factory import TrainedAgent, atomic_write_text, save_agent
+from agents.factory import (
+    TrainedAgent,
+    atomic_dir,
+    atomic_write_text,
+    save_agent,
+    save_agent_atomic,
+)
 
 __all__ = [
     "EVAL_FIELDS",
     "REFERENCE",
+    "REPLAY_BUFFER",
     "HeldOutEval",
     "evaluate_policy_cost",
+    "load_replay_buffer_npz",
     "plot_learning_curve",
+    "relative_gap",
     "save_checkpoint",
+    "save_replay_buffer_npz",
+    "scheme_cache_key",
     "scheme_costs",
 ]
 
@@ -80,6 +99,79 @@ def evaluate_policy_cost(
     )
 
 
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    return repr(value)
+
+
+def _source_digest(root: Path) -> str:
+    """SHA-256 over the code that determines a scheme's cost (the model, the schemes and the
+    rollout): an edit to any of them invalidates the cache."""
+    h = hashlib.sha256()
+    files = [*sorted((root / "sc3env").rglob("*.py")), *sorted((root / "baselines").rglob("*.py"))]
+    files.append(root / "evaluation" / "rollout.py")
+    for path in files:
+        if path.exists():
+            h.update(str(path.relative_to(root)).encode())
+            h.update(path.read_bytes())
+    return h.hexdigest()
+
+
+def scheme_cache_key(
+    name: str, env_kwargs: dict[str, Any], seeds: Sequence[int], n_steps: int | None
+) -> str:
+    """What determines a scheme's cost, as canonical JSON: the scheme, the env kwargs, the
+    *resolved* scenario (every loop's values, so an edited scenario file gives a new key),
+    the seeds, the steps and the code and numeric-library versions."""
+    import gymnasium as gym
+
+    import sc3env  # noqa: F401  (registers the env)
+    from agents.factory import ENV_ID
+    from sc3env.provenance import package_versions
+
+    env = gym.make(ENV_ID, **env_kwargs)
+    try:
+        scenario = dataclasses.asdict(env.unwrapped.scenario)
+    finally:
+        env.close()
+    versions = package_versions()
+    return json.dumps(
+        {
+            "scheme": name,
+            "env": env_kwargs,
+            "scenario": scenario,
+            "seeds": [int(s) for s in seeds],
+            "steps": n_steps,
+            "code": _source_digest(Path(__file__).resolve().parents[1]),
+            "versions": {k: versions.get(k) for k in ("numpy", "scipy", "cvxpy", "gymnasium")},
+        },
+        sort_keys=True,
+        default=_jsonable,
+    )
+
+
+def _read_cached_cost(path: Path, key: str) -> float | None:
+    """The cached cost, or ``None`` (with a warning) if the file is corrupt, is for another
+    key, or holds a cost that is not a positive finite number (a reference must divide)."""
+    try:
+        data = json.loads(path.read_text())
+        cost = float(data["cost"])
+        same = data["key"] == key
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        warnings.warn(f"{path}: unreadable scheme-cost cache ({exc}); recomputing", stacklevel=3)
+        return None
+    if not same:
+        warnings.warn(f"{path}: cache entry for another setup; recomputing", stacklevel=3)
+        return None
+    if not (np.isfinite(cost) and cost > 0):
+        warnings.warn(f"{path}: cached cost {cost!r} is not > 0; recomputing", stacklevel=3)
+        return None
+    return cost
+
+
 def scheme_costs(
     names: Sequence[str],
     env_kwargs: dict[str, Any],
@@ -88,50 +180,41 @@ def scheme_costs(
     cache_dir: str | Path | None = None,
 ) -> dict[str, float]:
     """Each scheme's mean summed excess cost on ``seeds`` (built with its ``env_options``
-    on top of ``env_kwargs``: same seeds, same channel traces). Cached in ``cache_dir``."""
+    on top of ``env_kwargs``: same seeds, same channel traces). Cached in ``cache_dir``,
+    keyed by content (:func:`scheme_cache_key`); a bad cache file is recomputed."""
     from baselines.schemes import SCHEMES
 
     out: dict[str, float] = {}
     for name in names:
         cls = SCHEMES[name]
         kwargs = {**env_kwargs, **cls.env_options}
-        key = json.dumps(
-            {"scheme": name, "env": kwargs, "seeds": list(seeds), "steps": n_steps},
-            sort_keys=True,
-            default=str,
-        )
         path = None
+        key = ""
         if cache_dir is not None:
+            key = scheme_cache_key(name, kwargs, seeds, n_steps)
             digest = hashlib.sha256(key.encode()).hexdigest()[:20]
             path = Path(cache_dir) / f"{name}-{digest}.json"
             if path.exists():
-                out[name] = float(json.loads(path.read_text())["cost"])
-                continue
+                cached = _read_cached_cost(path, key)
+                if cached is not None:
+                    out[name] = cached
+                    continue
         cost = evaluate_policy_cost(cls, kwargs, seeds, n_steps).cost
         out[name] = cost
-        if path is not None:
+        if path is not None and np.isfinite(cost) and cost > 0:
             atomic_write_text(path, json.dumps({"key": key, "cost": cost}))
     return out
 
 
-def _atomic_dir(target: Path, fill: Callable[[Path], None]) -> Path:
-    """Fill a temporary sibling folder, then rename it to ``target`` (atomic on POSIX);
-    an existing ``target`` is replaced (moved aside first, then removed)."""
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp"))
-    try:
-        fill(tmp)
-        if target.exists():
-            old = target.with_name(f".{target.name}.old")
-            shutil.rmtree(old, ignore_errors=True)
-            os.replace(target, old)
-            os.replace(tmp, target)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, target)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-    return target
+def relative_gap(cost: float, reference: float) -> float:
+    """``(cost - reference) / reference``; a reference that is not a positive finite number
+    gives no gap (``ValueError``), never a division by zero or a NaN."""
+    if not (np.isfinite(reference) and reference > 0):
+        raise ValueError(
+            f"{REFERENCE}'s excess cost is {reference!r}: a relative gap needs a positive "
+            "reference (is the cell so wide that no loop pays any excess?)"
+        )
+    return (float(cost) - reference) / reference
 
 
 def save_checkpoint(
@@ -143,17 +226,50 @@ def save_checkpoint(
     extra_files: dict[str, str] | None = None,
     replay_buffer: bool = False,
 ) -> Path:
-    """A complete checkpoint (model, VecNormalize statistics, config, ``extra_files``
-    texts, optionally the replay buffer), published at once by a folder rename."""
+    """A complete checkpoint (the agent in the safe format, ``extra_files`` texts,
+    optionally the replay buffer as ``replay_buffer.npz``), published at once by a folder
+    rename."""
 
     def fill(tmp: Path) -> None:
         save_agent(tmp, model, config, venv)
         for name, text in (extra_files or {}).items():
             (tmp / name).write_text(text)
-        if replay_buffer and hasattr(model, "save_replay_buffer"):
-            model.save_replay_buffer(tmp / "replay_buffer.pkl")
+        if replay_buffer and getattr(model, "replay_buffer", None) is not None:
+            save_replay_buffer_npz(model.replay_buffer, tmp / REPLAY_BUFFER)
 
-    return _atomic_dir(Path(folder), fill)
+    return atomic_dir(Path(folder), fill)
+
+
+REPLAY_BUFFER = "replay_buffer.npz"
+_BUFFER_ARRAYS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
+
+
+def save_replay_buffer_npz(buffer: Any, path: str | Path) -> None:
+    """An SB3 ``ReplayBuffer``'s arrays and position as ``.npz`` (no pickle)."""
+    arrays = {
+        k: np.asarray(getattr(buffer, k))
+        for k in _BUFFER_ARRAYS
+        if getattr(buffer, k, None) is not None
+    }
+    arrays["pos_full"] = np.asarray([int(buffer.pos), int(bool(buffer.full))], dtype=np.int64)
+    with open(path, "wb") as fh:
+        np.savez(fh, **arrays)
+
+
+def load_replay_buffer_npz(buffer: Any, path: str | Path) -> None:
+    """Fill ``buffer`` (same shapes) from :func:`save_replay_buffer_npz` (pickle refused)."""
+    with np.load(path, allow_pickle=False) as data:
+        for key in _BUFFER_ARRAYS:
+            if key in data.files:
+                target = getattr(buffer, key)
+                if target.shape != data[key].shape:
+                    raise ValueError(
+                        f"{path}: {key} has shape {data[key].shape}, the buffer {target.shape}"
+                    )
+                target[...] = data[key]
+        pos, full = (int(v) for v in data["pos_full"])
+    buffer.pos = pos
+    buffer.full = bool(full)
 
 
 def _csv_text(rows: Sequence[dict[str, Any]]) -> str:
@@ -248,6 +364,7 @@ class HeldOutEval(BaseCallback):
         history: Sequence[dict[str, float]] = (),
         save_replay_buffer: bool = False,
         verbose: int = 0,
+        should_stop: Callable[[], bool] | None = None,
     ) -> None:
         super().__init__(verbose)
         self.run_dir = Path(run_dir)
@@ -262,6 +379,8 @@ class HeldOutEval(BaseCallback):
         self.keep_checkpoints = int(keep_checkpoints)
         self.rows: list[dict[str, float]] = list(history)
         self.save_replay_buffer = save_replay_buffer
+        # Polled every step: True ends learn() cleanly (train.py's Ctrl-C handling).
+        self.should_stop = should_stop
         self.best_cost = min((r["summed_excess_cost"] for r in self.rows), default=np.inf)
         self.t0 = time.perf_counter()
         self.wall_offset = float(self.rows[-1]["wall_s"]) if self.rows else 0.0
@@ -276,6 +395,14 @@ class HeldOutEval(BaseCallback):
         if self.eval_freq > 0 and self._next_eval == n:
             self.evaluate()
 
+    def _on_rollout_end(self) -> None:
+        # SB3's rollout/ep_rew_mean is an episode's sum (horizon x the per-cycle reward);
+        # this is the same training episodes in the env's per-cycle unit.
+        episodes = list(getattr(self.model, "ep_info_buffer", None) or [])
+        if episodes:
+            per_cycle = [float(ep["r"]) / max(float(ep["l"]), 1.0) for ep in episodes]
+            self.logger.record("rollout/env_reward_per_cycle", float(np.mean(per_cycle)))
+
     def _on_step(self) -> bool:
         n = self.num_timesteps
         if self.eval_freq > 0 and n >= self._next_eval:
@@ -283,7 +410,7 @@ class HeldOutEval(BaseCallback):
         if self.checkpoint_freq > 0 and n >= self._next_ckpt:
             self.checkpoint()
             self._next_ckpt = (n // self.checkpoint_freq + 1) * self.checkpoint_freq
-        return True
+        return not (self.should_stop is not None and self.should_stop())
 
     # -- work --------------------------------------------------------------------------
     @property
@@ -296,7 +423,7 @@ class HeldOutEval(BaseCallback):
     def evaluate(self) -> dict[str, float]:
         agent = self.agent()
         summary = evaluate_policy_cost(lambda env: agent, self.env_kwargs, self.seeds, self.n_steps)
-        gap = (summary.cost - self.reference) / self.reference
+        gap = relative_gap(summary.cost, self.reference)
         row = {
             "timesteps": float(self.num_timesteps),
             "wall_s": round(self.wall_s, 2),
@@ -311,12 +438,13 @@ class HeldOutEval(BaseCallback):
         self.logger.record("eval/summed_excess_cost", summary.cost)
         self.logger.record("eval/gap_to_joint_optimal", gap)
         self.logger.record("eval/unstable_fraction", summary.unstable_fraction)
-        self.logger.record("eval/mean_reward", summary.mean_reward)
+        # The env's own reward unit: -sum_k excess_k / K per cycle (mean over cycles/seeds).
+        self.logger.record("eval/env_reward_per_cycle", summary.mean_reward)
         self.logger.dump(self.num_timesteps)
         self.write_history()
         if summary.cost < self.best_cost:
             self.best_cost = summary.cost
-            save_agent(self.run_dir / "best", self.model, self.config(), self.training_env)
+            save_agent_atomic(self.run_dir / "best", self.model, self.config(), self.training_env)
         if self.verbose:
             print(
                 f"[eval] t={self.num_timesteps} cost={summary.cost:.4f} "

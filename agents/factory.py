@@ -5,10 +5,14 @@ Hyperparameters live in ``agents/hyperparams.yaml`` keyed by env id, algorithm a
 ``default:<cost_mode>`` to every scenario in that cost mode; a scenario's own entry, and then
 ``<scenario>:<cost_mode>``, override them key by key.
 
-A saved agent is a folder with ``model.zip``, ``vecnormalize.pkl`` (when normalization is on)
-and ``config.json`` (everything needed to rebuild the env and repeat the run). Loading it
-gives a :class:`TrainedAgent` whose ``predict`` has the same signature as the schemes', so
-evaluation treats agents and schemes alike.
+A saved agent is a folder (:func:`save_agent`) that loads without unpickling anything:
+``policy.safetensors`` (weights), ``agent.json`` (spaces, policy kwargs, normalization
+statistics), ``config.json`` (everything needed to rebuild the env and repeat the run),
+``training_state.pt`` (optimizer states, ``torch.load(weights_only=True)``) and
+``manifest.json`` (hashes that loading checks); SB3's ``model.zip`` is also written but only
+read by ``load_agent(folder, trusted=True)``. Loading it gives a :class:`TrainedAgent`
+whose ``predict`` has the same signature as the schemes', so evaluation treats agents and
+schemes alike.
 
 The run key ``structure: requirement`` (:mod:`agents.structured`) puts a requirement-aware
 action map (and observation features) between the policy and the env, in training
@@ -21,8 +25,9 @@ from __future__ import annotations
 import copy
 import json
 import os
+import signal
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -46,20 +51,33 @@ from agents.structured import (
 )
 
 __all__ = [
+    "AGENT_FORMAT",
     "ALGOS",
     "ENV_ID",
     "REWARD_TRANSFORMS",
+    "AgentFormatError",
     "RewardTransform",
     "TrainedAgent",
     "apply_overrides",
+    "atomic_dir",
     "atomic_write_text",
+    "build_model_from_record",
+    "is_agent_folder",
     "load_agent",
     "load_hyperparams",
+    "load_policy_weights",
+    "load_training_state",
     "make_model",
     "make_vec_env",
+    "normalization_record",
+    "read_agent_record",
     "resolve_algo_kwargs",
+    "restore_normalization",
     "save_agent",
+    "save_agent_atomic",
     "structure_of",
+    "verify_manifest",
+    "write_manifest",
 ]
 
 ENV_ID = "sc3env/MultiLoop-v0"
@@ -193,7 +211,20 @@ def make_vec_env(
             f"reward_transform must be one of {REWARD_TRANSFORMS}, got {reward_transform!r}"
         )
     fns = [_env_factory(env_kwargs, seed, i, reward_transform) for i in range(n_envs)]
-    venv: VecEnv = SubprocVecEnv(fns, start_method="fork") if subprocess else DummyVecEnv(fns)
+    if subprocess:
+        # Workers ignore Ctrl-C (forked: they inherit it): the parent stops them through
+        # close(), so a SIGINT to the process group gives no worker tracebacks.
+        import threading
+
+        main_thread = threading.current_thread() is threading.main_thread()
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main_thread else None
+        try:
+            venv: VecEnv = SubprocVecEnv(fns, start_method="fork")
+        finally:
+            if main_thread:
+                signal.signal(signal.SIGINT, previous)
+    else:
+        venv = DummyVecEnv(fns)
     venv.seed(seed)
     rmap = structure_map(structure, env_kwargs, structure_kwargs)
     if rmap is not None:
@@ -265,27 +296,295 @@ def _atomic_write_bytes(path: Path, write: Callable[[str], None]) -> None:
             os.remove(tmp)
 
 
+AGENT_FORMAT = "sc3env-agent/1"
+"""Format tag of a saved agent folder (``manifest.json``)."""
+MANIFEST = "manifest.json"
+SAFE_FILES = ("config.json", "agent.json", "policy.safetensors")
+"""What :func:`load_agent` reads by default: JSON and safetensors only (nothing unpickled)."""
+TRAINING_STATE = "training_state.pt"
+"""Optimizer states and torch variables (``torch.load(weights_only=True)``): for resuming."""
+_TORCH_CLASSES: dict[str, type] = {
+    **{f"torch.nn.{c.__name__}": c for c in ACTIVATIONS.values()},
+    **{f"torch.optim.{n}": getattr(torch.optim, n) for n in ("Adam", "AdamW", "RMSprop", "SGD")},
+}
+
+
+class AgentFormatError(ValueError):
+    """An agent folder that cannot be loaded safely (missing, inconsistent or unsafe file)."""
+
+
+def _encode_json(value: Any, where: str) -> Any:
+    """JSON-safe copy of policy kwargs: classes by allow-listed name, no pickles."""
+    if isinstance(value, type):
+        for name, cls in _TORCH_CLASSES.items():
+            if value is cls:
+                return {"__class__": name}
+        raise ValueError(f"{where}: class {value!r} cannot be saved without pickle")
+    if isinstance(value, dict):
+        return {str(k): _encode_json(v, f"{where}.{k}") for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_encode_json(v, where) for v in value]
+    if value is None or isinstance(value, bool | int | float | str):
+        return value
+    raise ValueError(f"{where}: {type(value).__name__} cannot be saved without pickle")
+
+
+def _decode_json(value: Any, where: str) -> Any:
+    if isinstance(value, dict):
+        if set(value) == {"__class__"}:
+            name = value["__class__"]
+            if name not in _TORCH_CLASSES:
+                raise AgentFormatError(f"{where}: class {name!r} is not allowed")
+            return _TORCH_CLASSES[name]
+        return {k: _decode_json(v, f"{where}.{k}") for k, v in value.items()}
+    if isinstance(value, list):
+        return [_decode_json(v, where) for v in value]
+    return value
+
+
+def _floats(a: Any) -> list[Any]:
+    """Float array as a JSON list (repr round-trips float64 exactly; inf as a string)."""
+    return [float(x) if np.isfinite(x) else str(float(x)) for x in np.asarray(a, float).ravel()]
+
+
+def _array(values: list[Any], shape: list[int]) -> np.ndarray:
+    return np.asarray([float(v) for v in values], dtype=np.float64).reshape(shape)
+
+
+def _space_record(space: gym.Space) -> dict[str, Any]:
+    if not isinstance(space, gym.spaces.Box):
+        raise ValueError(f"only Box spaces can be saved, got {space}")
+    return {
+        "shape": list(space.shape),
+        "dtype": str(space.dtype),
+        "low": _floats(space.low),
+        "high": _floats(space.high),
+    }
+
+
+def _space(rec: dict[str, Any]) -> gym.spaces.Box:
+    shape = [int(n) for n in rec["shape"]]
+    dtype = np.dtype(str(rec["dtype"]))
+    return gym.spaces.Box(
+        low=_array(rec["low"], shape).astype(dtype),
+        high=_array(rec["high"], shape).astype(dtype),
+        shape=tuple(shape),
+        dtype=dtype,
+    )
+
+
+def _rms_record(rms: Any) -> dict[str, Any]:
+    mean = np.asarray(rms.mean, dtype=np.float64)
+    return {
+        "shape": list(mean.shape),
+        "mean": _floats(mean),
+        "var": _floats(rms.var),
+        "count": float(rms.count),
+    }
+
+
+def _rms(rec: dict[str, Any]) -> Any:
+    from stable_baselines3.common.running_mean_std import RunningMeanStd
+
+    shape = [int(n) for n in rec["shape"]]
+    rms = RunningMeanStd(shape=tuple(shape))
+    rms.mean = _array(rec["mean"], shape)
+    rms.var = _array(rec["var"], shape)
+    rms.count = float(rec["count"])
+    return rms
+
+
+def normalization_record(venv: Any) -> dict[str, Any] | None:
+    """A ``VecNormalize``'s statistics and settings as JSON (``None`` without one)."""
+    if not isinstance(venv, VecNormalize):
+        return None
+    return {
+        "norm_obs": bool(venv.norm_obs),
+        "norm_reward": bool(venv.norm_reward),
+        "clip_obs": float(venv.clip_obs),
+        "clip_reward": float(venv.clip_reward),
+        "epsilon": float(venv.epsilon),
+        "gamma": float(venv.gamma),
+        "obs_rms": _rms_record(venv.obs_rms),
+        "ret_rms": _rms_record(venv.ret_rms),
+    }
+
+
+def restore_normalization(venv: VecNormalize, record: dict[str, Any]) -> VecNormalize:
+    """Put saved statistics (:func:`normalization_record`) into ``venv``."""
+    venv.obs_rms = _rms(record["obs_rms"])
+    venv.ret_rms = _rms(record["ret_rms"])
+    for key in ("norm_obs", "norm_reward"):
+        setattr(venv, key, bool(record[key]))
+    for key in ("clip_obs", "clip_reward", "epsilon", "gamma"):
+        setattr(venv, key, float(record[key]))
+    return venv
+
+
+def _sha256(path: Path) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def write_manifest(folder: str | Path, names: Sequence[str]) -> Path:
+    """``manifest.json``: the format and the SHA-256 of each file, written last (atomically),
+    so a save interrupted half-way leaves files that do not match it."""
+    folder = Path(folder)
+    files = {name: _sha256(folder / name) for name in sorted(names)}
+    text = json.dumps({"format": AGENT_FORMAT, "files": files}, indent=2, sort_keys=True)
+    atomic_write_text(folder / MANIFEST, text)
+    return folder / MANIFEST
+
+
+def verify_manifest(folder: str | Path, names: Sequence[str]) -> dict[str, Any]:
+    """Check that each of ``names`` is in ``folder``'s manifest with the recorded hash."""
+    folder = Path(folder)
+    path = folder / MANIFEST
+    if not path.exists():
+        old = (folder / "model.zip").exists()
+        hint = (
+            " (an old pickle-based agent: load it with trusted=True only if you trust its "
+            "source, or convert it with `python -m agents.convert FOLDER`)"
+            if old
+            else ""
+        )
+        raise AgentFormatError(f"{path}: missing: not a saved agent folder{hint}")
+    try:
+        manifest = json.loads(path.read_text())
+        files = dict(manifest["files"])
+    except (ValueError, KeyError, TypeError) as exc:
+        raise AgentFormatError(f"{path}: unreadable manifest ({exc})") from None
+    if manifest.get("format") != AGENT_FORMAT:
+        raise AgentFormatError(f"{path}: format {manifest.get('format')!r}, need {AGENT_FORMAT}")
+    for name in names:
+        if name not in files:
+            raise AgentFormatError(f"{folder / name}: not listed in {MANIFEST}")
+        if not (folder / name).exists():
+            raise AgentFormatError(f"{folder / name}: missing (listed in {MANIFEST})")
+        if _sha256(folder / name) != files[name]:
+            raise AgentFormatError(
+                f"{folder / name}: does not match {MANIFEST} (an interrupted or mixed save; "
+                "the folder's files come from different saves)"
+            )
+    return manifest
+
+
 def save_agent(
     folder: str | Path,
     model: BaseAlgorithm,
     config: dict[str, Any],
     venv: VecEnv | None = None,
+    *,
+    sb3_zip: bool = True,
+    training_state: bool = True,
 ) -> Path:
-    """Save model, normalization statistics and config into ``folder`` (each atomically)."""
+    """Save an agent into ``folder`` in a format that loads without unpickling.
+
+    Files: ``policy.safetensors`` (the policy's weights), ``agent.json`` (format, spaces,
+    policy kwargs, counters, the ``VecNormalize`` statistics), ``config.json``,
+    ``training_state.pt`` (optimizer states, read with ``weights_only=True``, for resuming),
+    optionally SB3's own ``model.zip`` (read only by ``load_agent(..., trusted=True)``), and
+    ``manifest.json`` last: the SHA-256 of each file, which loading checks, so a folder
+    mixing two saves is refused. :func:`save_agent_atomic` also publishes the folder at once.
+    """
+    from safetensors.torch import save_file
+
     folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    names = list(SAFE_FILES)
+    # clone(): safetensors refuses tensors that share memory.
+    weights = {
+        k: v.detach().cpu().contiguous().clone() for k, v in model.policy.state_dict().items()
+    }
+    _atomic_write_bytes(folder / "policy.safetensors", lambda tmp: save_file(weights, tmp))
+    if training_state:
+        state_names, variable_names = model._get_torch_save_params()
+        from stable_baselines3.common.save_util import recursive_getattr
 
-    def save_model(tmp: str) -> None:
-        # SB3 appends ".zip" unless the name already ends with it.
-        model.save(tmp)
-        if os.path.exists(tmp + ".zip"):
-            os.replace(tmp + ".zip", tmp)
-
-    _atomic_write_bytes(folder / "model.zip", save_model)
-    if isinstance(venv, VecNormalize):
-        _atomic_write_bytes(folder / "vecnormalize.pkl", venv.save)
+        state = {
+            "optimizers": {
+                n: recursive_getattr(model, n).state_dict() for n in state_names if n != "policy"
+            },
+            "variables": {n: recursive_getattr(model, n).detach().cpu() for n in variable_names},
+        }
+        _atomic_write_bytes(folder / TRAINING_STATE, lambda tmp: torch.save(state, tmp))
+        names.append(TRAINING_STATE)
+    # The policy by its SB3 alias ("MlpPolicy"): rebuilt from the name, never unpickled.
+    aliases = [k for k, v in model.policy_aliases.items() if v is model.policy_class]
+    if not aliases:
+        raise ValueError(f"policy class {model.policy_class!r} has no SB3 alias to save it by")
+    policy_alias = aliases[0]
+    record = {
+        "format": AGENT_FORMAT,
+        "algo": next((k for k, v in ALGOS.items() if isinstance(model, v)), None),
+        "policy": str(policy_alias),
+        "policy_kwargs": _encode_json(dict(model.policy_kwargs), "policy_kwargs"),
+        "observation_space": _space_record(model.observation_space),
+        "action_space": _space_record(model.action_space),
+        "use_sde": bool(getattr(model, "use_sde", False)),
+        "counters": {
+            "num_timesteps": int(model.num_timesteps),
+            "n_updates": int(getattr(model, "_n_updates", 0)),
+            "episode_num": int(getattr(model, "_episode_num", 0)),
+        },
+        "normalization": normalization_record(venv),
+    }
+    atomic_write_text(folder / "agent.json", json.dumps(record, indent=2, sort_keys=True))
     text = json.dumps(config, indent=2, sort_keys=True, default=str)
-    _atomic_write_bytes(folder / "config.json", lambda tmp: Path(tmp).write_text(text))
+    atomic_write_text(folder / "config.json", text)
+    if sb3_zip:
+
+        def save_model(tmp: str) -> None:
+            # SB3 appends ".zip" unless the name already ends with it.
+            model.save(tmp)
+            if os.path.exists(tmp + ".zip"):
+                os.replace(tmp + ".zip", tmp)
+
+        _atomic_write_bytes(folder / "model.zip", save_model)
+        names.append("model.zip")
+    write_manifest(folder, names)
     return folder
+
+
+def atomic_dir(target: str | Path, fill: Callable[[Path], Any]) -> Path:
+    """Fill a temporary sibling folder, then rename it to ``target`` (atomic on POSIX);
+    an existing ``target`` is replaced (moved aside first, then removed)."""
+    import shutil
+
+    target = Path(target)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp"))
+    try:
+        fill(tmp)
+        os.chmod(tmp, 0o777 & ~_UMASK)  # mkdtemp makes 0700
+        if target.exists():
+            old = target.with_name(f".{target.name}.old")
+            shutil.rmtree(old, ignore_errors=True)
+            os.replace(target, old)
+            os.replace(tmp, target)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, target)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return target
+
+
+def save_agent_atomic(
+    folder: str | Path,
+    model: BaseAlgorithm,
+    config: dict[str, Any],
+    venv: VecEnv | None = None,
+    **kwargs: Any,
+) -> Path:
+    """:func:`save_agent` into a temporary sibling folder, renamed into place: a kill leaves
+    either the previous folder or the new one, never a mix."""
+    return atomic_dir(Path(folder), lambda tmp: save_agent(tmp, model, config, venv, **kwargs))
 
 
 def structure_of(config: dict[str, Any]) -> RequirementMap | None:
@@ -386,31 +685,177 @@ class TrainedAgent:
         return (env_action[0] if raw.ndim == 1 else env_action), state
 
 
-def load_agent(folder: str | Path) -> TrainedAgent:
-    """Load an agent saved by :func:`save_agent` (or by ``train.py``)."""
+class _SpacesEnv(gym.Env):
+    """An env that only carries spaces: SB3 needs one to build a model for inference."""
+
+    def __init__(self, observation_space: gym.Space, action_space: gym.Space) -> None:
+        self.observation_space = observation_space
+        self.action_space = action_space
+
+    def reset(self, *, seed: int | None = None, options: Any = None) -> tuple[Any, dict]:
+        return self.observation_space.sample(), {}
+
+    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict]:
+        return self.observation_space.sample(), 0.0, False, False, {}
+
+
+def read_agent_record(folder: str | Path, *, resume: bool = False) -> dict[str, Any]:
+    """``folder``'s ``agent.json`` and ``config.json`` after the manifest check (JSON only).
+    ``resume``: also check ``training_state.pt``."""
     folder = Path(folder)
-    if not (folder / "model.zip").exists():
-        raise FileNotFoundError(f"no model.zip in {folder}")
-    config = json.loads((folder / "config.json").read_text())
+    names = [*SAFE_FILES, *([TRAINING_STATE] if resume else [])]
+    verify_manifest(folder, names)
+    try:
+        record = json.loads((folder / "agent.json").read_text())
+        config = json.loads((folder / "config.json").read_text())
+    except ValueError as exc:
+        raise AgentFormatError(f"{folder}: unreadable JSON ({exc})") from None
+    if record.get("format") != AGENT_FORMAT:
+        raise AgentFormatError(f"{folder / 'agent.json'}: format {record.get('format')!r}")
+    record["config"] = config
+    return record
+
+
+def expects_obs_normalization(config: dict[str, Any]) -> bool:
+    """Whether the run normalized observations (hyperparameter ``normalize``)."""
+    norm = (config.get("hyperparams") or {}).get("normalize") or {}
+    return bool(norm) and bool(norm.get("norm_obs", True))
+
+
+def load_policy_weights(model: BaseAlgorithm, folder: str | Path) -> None:
+    """``policy.safetensors`` into ``model.policy`` (every key must match)."""
+    from safetensors.torch import load_file
+
+    path = Path(folder) / "policy.safetensors"
+    try:
+        weights = load_file(str(path), device="cpu")
+        model.policy.load_state_dict(weights, strict=True)
+    except (RuntimeError, OSError, ValueError) as exc:
+        raise AgentFormatError(f"{path}: does not fit the recorded policy ({exc})") from None
+
+
+def load_training_state(model: BaseAlgorithm, folder: str | Path) -> None:
+    """Optimizer states and torch variables from ``training_state.pt`` (no unpickling of
+    anything but tensors and plain containers: ``weights_only=True``)."""
+    from stable_baselines3.common.save_util import recursive_getattr
+
+    path = Path(folder) / TRAINING_STATE
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # UnpicklingError for anything that is not plain data
+        raise AgentFormatError(f"{path}: refused by the safe loader ({exc})") from None
+    for name, sd in state.get("optimizers", {}).items():
+        recursive_getattr(model, name).load_state_dict(sd)
+    with torch.no_grad():
+        for name, value in state.get("variables", {}).items():
+            recursive_getattr(model, name).copy_(value)  # in place: optimizers hold it
+
+
+def build_model_from_record(
+    record: dict[str, Any], *, seed: int | None = None, device: str = "cpu"
+) -> BaseAlgorithm:
+    """The SB3 model (no weights yet) rebuilt for inference from a saved record: its
+    algorithm, policy kwargs and spaces (``train.py --resume`` rebuilds from the run's
+    hyperparameters with :func:`make_model` instead)."""
+    algo = str(record.get("algo") or record["config"].get("algo", "ppo"))
+    if algo not in ALGOS:
+        raise AgentFormatError(f"unknown algo {algo!r} in agent.json")
+    obs_space = _space(record["observation_space"])
+    act_space = _space(record["action_space"])
+    venv = DummyVecEnv([lambda: _SpacesEnv(obs_space, act_space)])
+    extra: dict[str, Any] = {
+        "policy_kwargs": _decode_json(record.get("policy_kwargs") or {}, "policy_kwargs")
+    }
+    if algo in ("sac", "td3"):
+        extra["buffer_size"] = 1  # inference only: no replay memory
+    if algo == "ppo":
+        extra.update(n_steps=2, batch_size=2)  # a tiny rollout buffer, never filled
+    if record.get("use_sde"):
+        extra["use_sde"] = True
+    return ALGOS[algo](
+        str(record.get("policy", "MlpPolicy")), venv, seed=seed, device=device, verbose=0, **extra
+    )
+
+
+def _trusted_load(folder: Path, config: dict[str, Any]) -> TrainedAgent:
+    """The pickle-based path (SB3's ``model.zip``, ``vecnormalize.pkl``): runs code from the
+    files, so only for agents whose source you trust."""
     algo = config.get("algo", "ppo")
+    if not (folder / "model.zip").exists():
+        raise FileNotFoundError(f"{folder / 'model.zip'}: missing (trusted=True loads it)")
+    if (folder / MANIFEST).exists():
+        verify_manifest(folder, ["model.zip", "config.json"])
     model = ALGOS[algo].load(folder / "model.zip", device="cpu")
-    obs_rms = None
-    clip = 10.0
-    eps = 1e-8
+    norm: dict[str, Any] | None = None
     if (folder / "vecnormalize.pkl").exists():
         import pickle
 
         with open(folder / "vecnormalize.pkl", "rb") as fh:
             vn = pickle.load(fh)
-        obs_rms = vn.obs_rms if vn.norm_obs else None
-        clip = float(vn.clip_obs)
-        eps = float(vn.epsilon)
-    agent = TrainedAgent(
+        if not isinstance(vn, VecNormalize):
+            raise AgentFormatError(f"{folder / 'vecnormalize.pkl'}: not a VecNormalize")
+        norm = normalization_record(vn)
+    elif (folder / "agent.json").exists():
+        norm = json.loads((folder / "agent.json").read_text()).get("normalization")
+    if norm is None and expects_obs_normalization(config):
+        raise FileNotFoundError(
+            f"{folder / 'vecnormalize.pkl'}: missing, but config.json says observations were "
+            "normalized in training (the agent would act on unnormalized observations)"
+        )
+    return _agent(model, config, norm, folder)
+
+
+def _agent(
+    model: BaseAlgorithm, config: dict[str, Any], norm: dict[str, Any] | None, folder: Path
+) -> TrainedAgent:
+    use = norm is not None and norm.get("norm_obs")
+    return TrainedAgent(
         model=model,
         config=config,
-        obs_rms=obs_rms,
-        clip_obs=clip,
-        epsilon=eps,
+        obs_rms=_rms(norm["obs_rms"]) if use else None,
+        clip_obs=float(norm["clip_obs"]) if norm else 10.0,
+        epsilon=float(norm["epsilon"]) if norm else 1e-8,
         name=str(config.get("run_name", folder.name)),
     )
-    return agent
+
+
+def load_agent(folder: str | Path, *, trusted: bool = False) -> TrainedAgent:
+    """Load an agent saved by :func:`save_agent` (or by ``train.py``).
+
+    By default only JSON and safetensors are read (``config.json``, ``agent.json``,
+    ``policy.safetensors``, each checked against ``manifest.json``) and the policy is
+    rebuilt from the recorded configuration: a downloaded agent cannot run code on load.
+    ``trusted=True`` instead reads SB3's ``model.zip`` (and ``vecnormalize.pkl``), which
+    unpickles data and so can run arbitrary code: only for agents whose source you trust
+    (old folders without ``manifest.json``). A folder path or its ``model.zip`` /
+    ``policy.safetensors`` is accepted.
+    """
+    folder = Path(folder)
+    if folder.name in ("model.zip", "policy.safetensors", MANIFEST):
+        folder = folder.parent
+    if not folder.is_dir():
+        raise FileNotFoundError(f"{folder}: no such agent folder")
+    if trusted:
+        config = json.loads((folder / "config.json").read_text())
+        return _trusted_load(folder, config)
+    record = read_agent_record(folder)
+    config = record["config"]
+    norm = record.get("normalization")
+    if expects_obs_normalization(config) and not (norm and norm.get("norm_obs")):
+        raise AgentFormatError(
+            f"{folder / 'agent.json'}: no observation statistics, but config.json says "
+            "observations were normalized in training"
+        )
+    seed = config.get("seed")
+    model = build_model_from_record(record, seed=int(seed) if seed is not None else None)
+    load_policy_weights(model, folder)
+    model.num_timesteps = int(record.get("counters", {}).get("num_timesteps", 0))
+    return _agent(model, config, norm, folder)
+
+
+def is_agent_folder(folder: str | Path) -> bool:
+    """Whether ``folder`` holds a saved agent (either format), without reading it."""
+    folder = Path(folder)
+    return (folder / "config.json").exists() and (
+        (folder / MANIFEST).exists() or (folder / "model.zip").exists()
+    )

@@ -997,11 +997,15 @@ def _thresholds(
         with np.errstate(divide="ignore", invalid="ignore"):
             new = cur - res / dl.use[..., j]
         new = np.where(np.isfinite(new), np.maximum(new, 0.25 * cur), cur)
-        conv |= np.abs(new - cur) <= 1e-9 * cur
+        conv |= np.abs(new - cur) <= 1e-7 * cur
         lam[..., j] = np.where(conv, cur, new)
         if np.all(conv):
             break
     return np.where(allowed, lam[..., j], 0.0), x
+
+
+PROBE_ALL_MAX_K = 32
+"""Up to this many loops the dual search probes every threshold in one batched solve."""
 
 
 def _maximize_dual(
@@ -1014,13 +1018,13 @@ def _maximize_dual(
     in ``lam``. A binary search over the sorted thresholds finds the piece where it changes
     sign, then Newton (fixed served set) finds the smooth maximum if it lies inside that
     piece; else the maximum is the kink. With a shared CPU the two prices are searched in
-    turn (twice): coordinate ascent, which may stop short of the joint maximum, but any
-    prices give a bound."""
+    turn, once each from the root's prices: coordinate ascent, which may stop short of the
+    joint maximum (the search then explores more sets), but any prices give a bound."""
     lam = np.maximum(lam0, 1e-300)
     x0 = np.where(allowed[..., None], req_x, 0.5)
     m = lam.shape[1]
     best = None
-    for _ in range(1 if m == 1 else 2):
+    for _round in range(1):
         for j in range(m):
             cur = _maximize_dual_along(prob, allowed, req_x, lam, j, x0)
             best = cur if best is None else cur.where(cur.value > best.value, best)
@@ -1054,6 +1058,21 @@ def _maximize_dual_along(
     lo = np.zeros(n, dtype=int)
     hi = m.copy()  # i = m means: no threshold qualifies (every allowed loop served)
     x_start = x_thr
+    if k <= PROBE_ALL_MAX_K:
+        # Few loops: every threshold probed at once (one batched solve, not log2 K).
+        cells = np.repeat(rows, k)
+        lam_all = lam0[cells].copy()
+        lam_all[:, j] = np.maximum(t_sorted.ravel(), 1e-300)
+        dl = _dual_at(
+            _repeat_cells(prob, cells), lam_all, allowed[cells], req_x[cells], x_thr[cells], 3
+        )
+        rank = np.empty_like(order)
+        np.put_along_axis(rank, order, np.arange(k)[None, :].repeat(n, 0), axis=1)
+        incl = rank[cells] <= np.tile(np.arange(k), n)[:, None]
+        s_all = np.where(incl & allowed[cells], dl.use[..., j], 0.0).sum(axis=1) - 1.0
+        ok = (s_all.reshape(n, k) >= 0) & (np.arange(k)[None, :] < m[:, None])
+        lo = np.where(ok.any(axis=1), np.argmax(ok, axis=1), m)
+        hi = lo
     while np.any(lo < hi):
         mid = np.where(lo < hi, (lo + hi) // 2, np.minimum(lo, m - 1))
         dl = at(t_sorted[rows, np.maximum(mid, 0)], x_start)

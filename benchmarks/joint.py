@@ -121,7 +121,10 @@ def slsqp_time(k: int) -> tuple[float, float, float]:
 
 def scheme_table(n_seeds: int, steps: int | None) -> list[tuple[str, float, float]]:
     rows = []
-    for name, cls in SCHEMES.items():
+    # The stationary, per-cycle schemes (the dynamic-mode planners and the causal schemes
+    # have their own benchmarks and settings).
+    for name in ("JointOptimal", "PerLoopOptimal", "SumRate", "EqualShare", "Static5G"):
+        cls = SCHEMES[name]
         costs = [
             run_episode(
                 lambda env, c=cls: c(env, seed=0), dict(cls.env_options), seed, n_steps=steps

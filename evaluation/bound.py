@@ -29,7 +29,6 @@ written and both are checked against the bound.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import math
@@ -42,6 +41,7 @@ from typing import Any
 
 import numpy as np
 
+from evaluation.cli import ArgumentParser
 from evaluation.plotting import pyplot
 from sc3env.control import Plant, dynamic_cost, dynamic_entropy_step, lqr_cost_bound
 from sc3env.plant_sim import (
@@ -95,20 +95,31 @@ class Args:
 
 
 def parse_args(argv: Sequence[str] | None = None) -> Args:
-    p = argparse.ArgumentParser(
+    p = ArgumentParser(
         prog="evaluate.py bound",
         description="Simulated quantized loops against the paper's LQR bound.",
     )
     p.add_argument("--out", type=Path, required=True, help="output directory")
     p.add_argument("--seed", type=int, default=Args.seed)
-    p.add_argument("--replicas", type=int, default=Args.replicas)
-    p.add_argument("--cycles", type=int, default=Args.cycles)
-    p.add_argument("--warmup", type=int, default=Args.warmup)
-    p.add_argument("--trace-cycles", type=int, default=Args.trace_cycles)
-    p.add_argument("--trace-replicas", type=int, default=Args.trace_replicas)
+    sizes = ("replicas", "cycles", "warmup", "trace_cycles", "trace_replicas")
+    for name in sizes:
+        default = getattr(Args, name)
+        p.add_argument(
+            f"--{name.replace('_', '-')}", type=int, default=None, help=f"default {default}"
+        )
     p.add_argument("--quick", action="store_true", help="a fast smoke run (rough numbers)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     ns = p.parse_args(argv)
+    given = [f"--{n.replace('_', '-')}" for n in sizes if getattr(ns, n) is not None]
+    if ns.quick and given:
+        p.error(f"--quick sets the sizes itself: give it or {', '.join(given)}, not both")
+    try:
+        return _args_from(ns)
+    except ValueError as exc:
+        p.error(str(exc))
+
+
+def _args_from(ns: Any) -> Args:
     if ns.quick:
         return Args(
             out=ns.out,
@@ -124,12 +135,12 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
     return Args(
         out=ns.out,
         seed=ns.seed,
-        replicas=ns.replicas,
-        cycles=ns.cycles,
-        warmup=ns.warmup,
-        trace_cycles=ns.trace_cycles,
-        trace_replicas=ns.trace_replicas,
         progress=not ns.no_progress,
+        **{
+            n: getattr(ns, n)
+            for n in ("replicas", "cycles", "warmup", "trace_cycles", "trace_replicas")
+            if getattr(ns, n) is not None
+        },
     )
 
 

@@ -31,17 +31,22 @@ whatever the backend or the number of workers.
 from __future__ import annotations
 
 import argparse
-import concurrent.futures as cf
+import contextlib
 import dataclasses
 import hashlib
 import json
+import math
 import multiprocessing
+import multiprocessing.connection
 import os
 import platform
 import re
+import signal
 import subprocess
 import sys
 import time
+import traceback
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -49,6 +54,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from evaluation.cli import ArgumentParser, UsageError
 from sc3env.provenance import package_versions
 
 __all__ = [
@@ -90,8 +96,12 @@ COLUMNS = (
     "trace_sha",
     "config_sha256",
     "sc3env_version",
+    "cost_mode",
+    "scenario_name",
 )
-"""Columns of ``results.csv`` (costs: summed over loops, mean over cycles)."""
+"""Columns of ``results.csv`` (costs: summed over loops, mean over cycles). ``cost_mode`` is
+the cost model every run is scored with; ``scenario_name`` the scenario's ``name`` (plots and
+the report use it; ``scenario`` is the preset or file as given)."""
 
 TIMING_COLUMNS = ("decision_time_mean_s", "decision_time_p95_s", "wall_time_s")
 """Measured wall-clock columns: the only ones that differ between identical runs."""
@@ -155,6 +165,9 @@ class Args:
             raise ValueError("give at least one scenario")
         if not self.seeds:
             raise ValueError("give at least one seed")
+        bad = [s for s in self.seeds if isinstance(s, bool) or not isinstance(s, int) or s < 0]
+        if bad:
+            raise ValueError(f"seeds must be integers >= 0, got {bad}")
         if len(set(self.seeds)) != len(self.seeds):
             raise ValueError(f"repeated seeds in {self.seeds}")
         if not self.schemes and not self.agents:
@@ -165,6 +178,26 @@ class Args:
             raise ValueError(f"workers must be >= 1, got {self.workers}")
         if self.backend not in ("local", "ray"):
             raise ValueError(f"backend must be 'local' or 'ray', got {self.backend!r}")
+        from sc3env.scenario import COST_MODES
+
+        if self.cost_mode is not None and self.cost_mode not in COST_MODES:
+            raise ValueError(
+                f"cost_mode must be one of {sorted(COST_MODES)}, got {self.cost_mode!r}"
+            )
+        keys = [k for k, _ in self.overrides]
+        if len(set(keys)) != len(keys):
+            raise ValueError(f"--set gives a key twice: {keys}")
+        if self.sweep is not None and self.sweep.param in keys:
+            raise ValueError(f"--sweep {self.sweep.param} and --set {self.sweep.param} clash")
+        if self.sweep is not None and not self.sweep.values:
+            raise ValueError(f"--sweep {self.sweep.param}: give at least one value")
+        if self.cost_mode is not None and (
+            "cost_mode" in keys or (self.sweep is not None and self.sweep.param == "cost_mode")
+        ):
+            raise ValueError("give the cost mode once: --cost-mode or --set/--sweep cost_mode")
+        for key, value in self.overrides:
+            if isinstance(value, float) and not math.isfinite(value):
+                raise ValueError(f"--set {key}={value!r}: must be finite")
         from baselines.schemes import SCHEMES
 
         unknown = [s for s in self.schemes if s not in SCHEMES]
@@ -197,7 +230,9 @@ def _key_value(text: str) -> tuple[str, Any]:
 
 
 def parse_args(argv: Sequence[str] | None = None) -> Args:
-    p = argparse.ArgumentParser(
+    from sc3env.scenario import COST_MODES
+
+    p = ArgumentParser(
         prog="evaluate.py compare",
         description="Run schemes and trained agents on identical channel traces and report.",
     )
@@ -223,7 +258,12 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
         metavar="KEY=VALUE",
         help="fixed env kwarg for every run (repeatable)",
     )
-    p.add_argument("--cost-mode", choices=("stationary", "dynamic"), default=None)
+    p.add_argument(
+        "--cost-mode",
+        choices=sorted(COST_MODES),
+        default=None,
+        help="cost model of every run (default: the scenario's); simulated: quantized plants",
+    )
     p.add_argument("--steps", type=int, default=None, help="cycles per episode (default: horizon)")
     p.add_argument("--reference", default=REFERENCE, help="policy the gaps are measured against")
     p.add_argument("--workers", type=int, default=None, help="parallel jobs (default: CPUs)")
@@ -234,7 +274,9 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
     ns = p.parse_args(argv)
     if ns.n_seeds is not None:
         if ns.n_seeds < 1:
-            p.error("--n-seeds must be >= 1")
+            p.error(f"--n-seeds must be >= 1, got {ns.n_seeds}")
+        if ns.seed0 < 0:
+            p.error(f"--seed0 must be >= 0, got {ns.seed0}")
         seed_list = tuple(range(ns.seed0, ns.seed0 + ns.n_seeds))
     elif ns.seeds is not None:
         seed_list = tuple(ns.seeds)
@@ -293,10 +335,16 @@ def scheme_spec(name: str) -> PolicySpec:
 
 def agent_spec(path: Path, taken: set[str]) -> PolicySpec:
     """Read an agent folder's ``config.json`` (torch is imported only by the workers)."""
-    folder = path.parent if path.name == "model.zip" else path
-    if not (folder / "model.zip").exists():
-        raise FileNotFoundError(f"no model.zip in {folder}")
-    config = json.loads((folder / "config.json").read_text())
+    files = ("model.zip", "policy.safetensors", "manifest.json")
+    folder = path.parent if path.name in files else path
+    if not any((folder / f).exists() for f in files[:2]):
+        raise FileNotFoundError(f"agent {folder}: no model.zip or policy.safetensors in {folder}")
+    try:
+        config = json.loads((folder / "config.json").read_text())
+    except (OSError, ValueError) as err:
+        raise UsageError(f"agent {folder}: cannot read config.json ({err})") from err
+    if not isinstance(config, dict) or not isinstance(config.get("env_kwargs", {}), dict):
+        raise UsageError(f"agent {folder}: config.json must map env_kwargs to a table")
     env_kwargs = dict(config.get("env_kwargs", {}))
     generic = folder.name in ("best", "final", "model", "latest") or folder.name.startswith("ckpt")
     base = str(config.get("run_name") or folder.name) if generic else folder.name
@@ -331,6 +379,8 @@ class Job:
     steps: int | None
     config_sha256: str
     sc3env_version: str
+    cost_mode: str = ""
+    scenario_name: str = ""
 
 
 @dataclass
@@ -345,6 +395,8 @@ class JobResult:
     bandwidth_ul_hz: np.ndarray
     bandwidth_dl_hz: np.ndarray
     stable: np.ndarray
+    cpu_hz: np.ndarray | None = None
+    """``(steps, K)`` CPU of each loop (what the allocation plot shows when it is shared)."""
 
 
 def env_kwargs_for(args: Args, scenario: str, value: Any, policy: PolicySpec) -> dict[str, Any]:
@@ -464,6 +516,8 @@ def run_job(job: Job) -> JobResult:
         "trace_sha": recorders[0].sha(),
         "config_sha256": job.config_sha256,
         "sc3env_version": job.sc3env_version,
+        "cost_mode": job.cost_mode,
+        "scenario_name": job.scenario_name or job.scenario,
     }
     band = res.bandwidth_ul_hz + res.bandwidth_dl_hz
     per_loop = {
@@ -481,6 +535,7 @@ def run_job(job: Job) -> JobResult:
         bandwidth_ul_hz=res.bandwidth_ul_hz,
         bandwidth_dl_hz=res.bandwidth_dl_hz,
         stable=res.stable.astype(bool),
+        cpu_hz=res.cpu_hz,
     )
 
 
@@ -492,42 +547,142 @@ def _worker_init() -> None:
     os.environ["MKL_NUM_THREADS"] = "1"
 
 
-def _run_local(jobs: Sequence[Job], workers: int, bar: Any) -> list[JobResult]:
-    if workers == 1 or len(jobs) == 1:
-        out = []
-        for job in jobs:
-            out.append(run_job(job))
-            bar.update()
-        return out
-    ctx = multiprocessing.get_context("spawn")
-    out = []
-    with cf.ProcessPoolExecutor(
-        max_workers=min(workers, len(jobs)), mp_context=ctx, initializer=_worker_init
-    ) as pool:
-        futures = {pool.submit(run_job, job): job for job in jobs}
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """Have the kernel SIGKILL this worker when the parent dies (Linux ``prctl``), so a
+    SIGKILL of compare leaves no orphans; the loop in :func:`_worker_main` also checks
+    ``os.getppid()`` (other systems, and a parent that died before the ``prctl``)."""
+    if sys.platform.startswith("linux"):
         try:
-            for fut in cf.as_completed(futures):
-                try:
-                    out.append(fut.result())
-                except Exception as exc:
-                    job = futures[fut]
-                    raise RuntimeError(
-                        f"job failed: {job.policy.name} on {job.scenario} "
-                        f"{job.param}={job.value!r} seed {job.seed}: {exc}"
-                    ) from exc
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() != parent_pid:
+        os._exit(0)
+
+
+def _worker_main(conn: Any, parent_pid: int) -> None:
+    """A local worker: run the jobs the parent sends on ``conn`` until it sends ``None``.
+
+    Ctrl-C goes to the whole process group: workers ignore it and the parent, which keeps
+    the finished results, terminates them."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _worker_init()
+    _die_with_parent(parent_pid)
+    while True:
+        if not conn.poll(1.0):
+            if os.getppid() != parent_pid:
+                return
+            continue
+        try:
+            job = conn.recv()
+        except (EOFError, OSError):
+            return
+        if job is None:
+            return
+        try:
+            conn.send(("ok", run_job(job)))
+        except Exception as exc:
+            conn.send(("error", f"{type(exc).__name__}: {exc}", traceback.format_exc()))
+
+
+def _job_failed(job: Job, what: str) -> RuntimeError:
+    return RuntimeError(
+        f"job failed: {job.policy.name} on {job.scenario} {job.param}={job.value!r} "
+        f"seed {job.seed}: {what}"
+    )
+
+
+def _run_local(jobs: Sequence[Job], workers: int, bar: Any) -> tuple[list[JobResult], bool]:
+    """Run the jobs; returns the finished results and whether Ctrl-C cut the run short."""
+    out: list[JobResult] = []
+    if workers == 1 or len(jobs) == 1:
+        try:
+            for job in jobs:
+                out.append(run_job(job))
                 bar.update()
-        except BaseException:
-            pool.shutdown(wait=False, cancel_futures=True)
-            raise
-    return out
+        except KeyboardInterrupt:
+            return out, True
+        return out, False
+    ctx = multiprocessing.get_context("spawn")
+    procs: list[Any] = []
+    conns: list[Any] = []
+    # Workers start with SIGINT blocked (the mask survives exec): a Ctrl-C during their
+    # start-up neither kills them with a traceback nor is lost for the parent (it stays
+    # pending here until unblocked).
+    old_mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        for _ in range(min(workers, len(jobs))):
+            parent_conn, child_conn = ctx.Pipe()
+            proc = ctx.Process(target=_worker_main, args=(child_conn, os.getpid()), daemon=True)
+            proc.start()
+            child_conn.close()
+            procs.append(proc)
+            conns.append(parent_conn)
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old_mask)
+    queue = deque(jobs)
+    busy: dict[Any, Job] = {}
+    interrupted = False
+    try:
+        for conn in conns:
+            if queue:
+                busy[conn] = queue.popleft()
+                conn.send(busy[conn])
+        sentinels = {p.sentinel: conn for p, conn in zip(procs, conns, strict=True)}
+        while busy:
+            ready = multiprocessing.connection.wait([*busy, *sentinels])
+            for item in ready:
+                if item in sentinels:  # a worker exited: fatal if it died on a job
+                    conn = sentinels.pop(item)
+                    if conn in busy and not conn.poll():
+                        raise _job_failed(busy[conn], "the worker process died")
+                    continue
+                if item not in busy:
+                    continue
+                job = busy.pop(item)
+                try:
+                    msg = item.recv()
+                except (EOFError, OSError):
+                    raise _job_failed(job, "the worker process died") from None
+                if msg[0] != "ok":
+                    raise _job_failed(job, f"{msg[1]}\n{msg[2]}")
+                out.append(msg[1])
+                bar.update()
+                if queue:
+                    busy[item] = queue.popleft()
+                    item.send(busy[item])
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        if busy or interrupted:  # Ctrl-C or a failed job: stop the others now
+            for proc in procs:
+                proc.terminate()
+        else:
+            for conn in conns:
+                with contextlib.suppress(OSError):
+                    conn.send(None)
+        for proc in procs:
+            proc.join(timeout=5)
+            if proc.is_alive():
+                proc.kill()
+                proc.join()
+        for conn in conns:
+            conn.close()
+    return out, interrupted
 
 
-def _run_ray(jobs: Sequence[Job], args: Args, bar: Any) -> list[JobResult]:
+def _run_ray(jobs: Sequence[Job], args: Args, bar: Any) -> tuple[list[JobResult], bool]:
     try:
         import ray
     except ImportError:
-        raise SystemExit(
-            "error: --backend ray needs Ray: pip install -e '.[ray]' (or pip install ray)"
+        raise UsageError(
+            "--backend ray needs Ray: pip install -e '.[ray]' (or pip install ray)"
         ) from None
     root = Path(__file__).resolve().parents[1]
     init: dict[str, Any] = {"ignore_reinit_error": True, "include_dashboard": False}
@@ -547,19 +702,21 @@ def _run_ray(jobs: Sequence[Job], args: Args, bar: Any) -> list[JobResult]:
     remote = ray.remote(num_cpus=1)(run_job)
     pending = {remote.remote(job): job for job in jobs}
     out = []
-    while pending:
-        done, _ = ray.wait(list(pending), num_returns=1)
-        for ref in done:
-            job = pending.pop(ref)
-            try:
-                out.append(ray.get(ref))
-            except Exception as exc:
-                raise RuntimeError(
-                    f"job failed: {job.policy.name} on {job.scenario} "
-                    f"{job.param}={job.value!r} seed {job.seed}: {exc}"
-                ) from exc
-            bar.update()
-    return out
+    try:
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            for ref in done:
+                job = pending.pop(ref)
+                try:
+                    out.append(ray.get(ref))
+                except Exception as exc:
+                    raise _job_failed(job, str(exc)) from exc
+                bar.update()
+    except KeyboardInterrupt:
+        for ref in pending:
+            ray.cancel(ref, force=True)
+        return out, True
+    return out, False
 
 
 # --------------------------------------------------------------------------------------------
@@ -644,11 +801,44 @@ class Outcome:
     config: dict[str, Any]
     files: list[Path] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
+    meta: dict[tuple[str, str], dict[str, Any]] = field(default_factory=dict)
+    """:func:`scenario_meta` of the run (names, cost modes, shared CPU)."""
+
+
+def scenario_meta(args: Args) -> dict[tuple[str, str], dict[str, Any]]:
+    """Per (scenario as given, repr(value)): the scenario's ``name`` (made unique across the
+    given scenarios), ``cost_mode`` and ``cpu_shared``, as the env resolves them."""
+    from sc3env.scenario import Scenario
+
+    values = args.sweep.values if args.sweep is not None else ("",)
+    out: dict[tuple[str, str], dict[str, Any]] = {}
+    taken: set[str] = set()
+    for spec in args.scenarios:
+        label = None
+        for value in values:
+            kw = env_kwargs_for(args, spec, value, PolicySpec("", "scheme", False))
+            sc = Scenario.load(kw.pop("scenario"), **kw)
+            if label is None:
+                label, i = sc.name, 2
+                while label in taken:
+                    label, i = f"{sc.name}-{i}", i + 1
+                taken.add(label)
+            out[(spec, repr(value))] = {
+                "name": label,
+                "cost_mode": sc.cost_mode,
+                "cpu_shared": bool(sc.cpu_shared),
+            }
+    return out
 
 
 def make_jobs(
-    args: Args, policies: Sequence[PolicySpec], config_sha: str, version: str
+    args: Args,
+    policies: Sequence[PolicySpec],
+    config_sha: str,
+    version: str,
+    meta: dict[tuple[str, str], dict[str, Any]] | None = None,
 ) -> list[Job]:
+    meta = scenario_meta(args) if meta is None else meta
     values = args.sweep.values if args.sweep is not None else ("",)
     param = args.sweep.param if args.sweep is not None else ""
     jobs = []
@@ -669,6 +859,8 @@ def make_jobs(
                             steps=args.steps,
                             config_sha256=config_sha,
                             sc3env_version=version,
+                            cost_mode=meta[(scenario, repr(value))]["cost_mode"],
+                            scenario_name=meta[(scenario, repr(value))]["name"],
                         )
                     )
     return jobs
@@ -686,6 +878,10 @@ def _check_agents(args: Args, policies: Sequence[PolicySpec], notes: list[str]) 
         if spec.kind != "agent":
             continue
         trained = dict(spec.trained_env_kwargs)
+        try:  # load once here (safe loader: no unpickling), so a bad folder is one line
+            _load_agent(str(spec.path))
+        except (ValueError, OSError, KeyError) as err:
+            raise UsageError(f"agent {spec.path}: cannot load it: {err}") from err
         ref = gym.make(ENV_ID, **trained)
         want = (ref.observation_space.shape, ref.action_space.shape)
         ref.close()
@@ -695,20 +891,31 @@ def _check_agents(args: Args, policies: Sequence[PolicySpec], notes: list[str]) 
                 have = (env.observation_space.shape, env.action_space.shape)
                 env.close()
                 if have != want:
-                    raise SystemExit(
-                        f"error: {spec.name} (trained on {trained}) has observation/action "
-                        f"shapes {want}, but {scenario} {args.sweep.param if args.sweep else ''}"
-                        f"={value!r} gives {have}; drop the agent or that scenario/value"
+                    where = f" {args.sweep.param}={value!r}" if args.sweep else ""
+                    raise UsageError(
+                        f"agent {spec.path}: {spec.name} (trained on {trained}) has "
+                        f"observation/action shapes {want}, but {scenario}{where} gives "
+                        f"{have}; drop the agent or that scenario/value"
                     )
         notes.append(f"`{spec.name}` ({spec.path}) was trained on env kwargs `{trained}`.")
 
 
-def run(args: Args) -> Outcome:
-    """Run every job and write every output file into ``args.out``."""
-    from tqdm.auto import tqdm
+@dataclass
+class Plan:
+    """A validated comparison, ready to run: every configuration error is raised while
+    building it (:func:`prepare`), before any job starts or any file is written."""
 
-    from evaluation import report
+    args: Args
+    policies: list[PolicySpec]
+    config: dict[str, Any]
+    sha: str
+    jobs: list[Job]
+    meta: dict[tuple[str, str], dict[str, Any]]
+    notes: list[str]
 
+
+def prepare(args: Args) -> Plan:
+    """Resolve and check everything (scenarios, sweep values, overrides, agents)."""
     taken: set[str] = set(args.schemes)
     policies = [scheme_spec(s) for s in args.schemes]
     for path in args.agents:
@@ -716,31 +923,49 @@ def run(args: Args) -> Outcome:
         taken.add(spec.name)
         policies.append(spec)
     notes: list[str] = []
+    values = args.sweep.values if args.sweep is not None else ("",)
+    config = build_config(args, policies, values)  # builds every Scenario: raises here
+    meta = scenario_meta(args)
     _check_agents(args, policies, notes)
     if args.sweep is not None and args.sweep.param == "cpu_hz":
         notes.append(
             "`cpu_hz` is the shared CPU pool: it changes nothing unless `cpu_mode=shared` "
             "(sweep `loop_cpu_hz` for the loops' own CPUs)."
         )
-    values = args.sweep.values if args.sweep is not None else ("",)
-    config = build_config(args, policies, values)
+    if args.reference not in {p.name for p in policies}:
+        notes.append(f"The reference `{args.reference}` is not among the policies: no gaps.")
     sha = config_hash(config)
-    version = config["versions"]["sc3env"]
-    jobs = make_jobs(args, policies, sha, version)
-    args.out.mkdir(parents=True, exist_ok=True)
+    jobs = make_jobs(args, policies, sha, config["versions"]["sc3env"], meta)
+    return Plan(args, policies, config, sha, jobs, meta, notes)
+
+
+def run(args: Args) -> Outcome:
+    """Run every job and write every output file into ``args.out`` (as a unit).
+
+    Ctrl-C stops the workers at once; the finished runs are written as a report marked
+    partial (``outcome.config["partial"]``) unless none had finished, then it re-raises
+    ``KeyboardInterrupt`` with nothing written."""
+    from tqdm.auto import tqdm
+
+    from evaluation import report
+
+    plan = prepare(args)
+    jobs = plan.jobs
     t0 = time.perf_counter()
     desc = f"compare ({args.backend}, {args.n_workers} workers)"
     with tqdm(total=len(jobs), desc=desc, unit="run", disable=not args.progress) as bar:
         if args.backend == "ray":
-            results = _run_ray(jobs, args, bar)
+            results, interrupted = _run_ray(jobs, args, bar)
         else:
-            results = _run_local(jobs, args.n_workers, bar)
+            results, interrupted = _run_local(jobs, args.n_workers, bar)
+    if interrupted and not results:
+        raise KeyboardInterrupt
     elapsed = time.perf_counter() - t0
     results.sort(key=lambda r: r.index)
     rows = [r.row for r in results]
     full_config = {
-        **config,
-        "config_sha256": sha,
+        **plan.config,
+        "config_sha256": plan.sha,
         "git": _git_state(),
         "command": "python evaluate.py compare " + " ".join(sys.argv[2:])
         if len(sys.argv) > 1 and sys.argv[1] == "compare"
@@ -754,15 +979,31 @@ def run(args: Args) -> Outcome:
             "platform": platform.platform(),
         },
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "partial": bool(interrupted),
+        "runs_planned": len(jobs),
+        "runs_finished": len(results),
+        "scenario_meta": [
+            {"scenario": spec, "value": value, **m} for (spec, value), m in plan.meta.items()
+        ],
     }
-    outcome = Outcome(rows=rows, results=results, config=full_config, notes=notes)
+    outcome = Outcome(rows=rows, results=results, config=full_config, notes=plan.notes)
+    outcome.meta = plan.meta
     outcome.files = report.write_all(args, outcome)
     return outcome
 
 
 def main(argv: list[str] | None = None) -> int:
+    from evaluation.cli import EXIT_INTERRUPTED
+
     args = parse_args(argv)
     outcome = run(args)
+    if outcome.config.get("partial"):
+        print(
+            f"interrupted: wrote the {len(outcome.rows)} finished of "
+            f"{outcome.config['runs_planned']} runs, marked partial, to {args.out}",
+            file=sys.stderr,
+        )
+        return EXIT_INTERRUPTED
     print(f"wrote the comparison ({len(outcome.rows)} runs) to {args.out}")
     print(f"report: {args.out / 'summary.md'}")
     return 0

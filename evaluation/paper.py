@@ -18,7 +18,6 @@ Everything is computed on the vectorized paths (one batch per curve or grid).
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import math
@@ -35,6 +34,7 @@ from baselines.optimal import loop_snr_coefficients, optimal_allocation_sweep
 from baselines.p3 import solve_p3
 from baselines.static5g import static_5g_batch
 from baselines.sumrate import sum_rate_sweep
+from evaluation.cli import ArgumentParser
 from evaluation.plotting import pyplot as _plt
 from sc3env.config import LoopConfig
 from sc3env.cycle import Allocation
@@ -74,26 +74,31 @@ class Args:
 
 
 def parse_args(argv: Sequence[str] | None = None) -> Args:
-    p = argparse.ArgumentParser(
+    p = ArgumentParser(
         prog="evaluate.py paper", description="Reproduce the paper's Figs. 2-4 and numbers."
     )
     p.add_argument("--out", type=Path, required=True, help="output directory")
-    p.add_argument("--fig2-points", type=int, default=Args.fig2_points)
-    p.add_argument("--fig4-points", type=int, default=Args.fig4_points)
+    p.add_argument("--fig2-points", type=int, default=None, help=f"default {Args.fig2_points}")
+    p.add_argument("--fig4-points", type=int, default=None, help=f"default {Args.fig4_points}")
     p.add_argument("--d0-bits", type=float, default=Args.d0_bits)
     p.add_argument(
         "--coarse", action="store_true", help="coarse grids (41 points) for a quick check"
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     ns = p.parse_args(argv)
-    fig2, fig4 = (41, 41) if ns.coarse else (ns.fig2_points, ns.fig4_points)
-    return Args(
-        out=ns.out,
-        fig2_points=fig2,
-        fig4_points=fig4,
-        d0_bits=ns.d0_bits,
-        progress=not ns.no_progress,
-    )
+    if ns.coarse and (ns.fig2_points is not None or ns.fig4_points is not None):
+        p.error("--coarse sets the grids to 41 points: give it or --fig2-points/--fig4-points")
+    coarse = 41 if ns.coarse else None
+    try:
+        return Args(
+            out=ns.out,
+            fig2_points=coarse or (Args.fig2_points if ns.fig2_points is None else ns.fig2_points),
+            fig4_points=coarse or (Args.fig4_points if ns.fig4_points is None else ns.fig4_points),
+            d0_bits=ns.d0_bits,
+            progress=not ns.no_progress,
+        )
+    except ValueError as exc:
+        p.error(str(exc))
 
 
 # --------------------------------------------------------------------------------------------

@@ -1,13 +1,19 @@
 """Files of ``evaluate.py compare``: tables, paired statistics, the markdown report, plots.
 
-Statistics are over seeds (one channel trace each, shared by all policies): mean and 95%
-Student-t interval of each run's summed cost; the gap to the reference is paired, the mean
-over seeds of ``100 (c_s - c_ref,s) / c_ref,s`` with its own t-interval.
+Statistics are over seeds (one channel trace each, shared by all policies): the mean of each
+run's summed cost with a 95% interval computed in log space (:func:`positive_ci`: it stays
+positive, as the cost does, where a plain t-interval would reach below zero with few seeds);
+the gap to the reference is paired, the mean over seeds of ``100 (c_s - c_ref,s) / c_ref,s``
+with its own t-interval. Fewer than :data:`MIN_SEEDS` seeds are warned about.
+
+The files are written as a unit (:mod:`evaluation.outputs`): into a staging folder that then
+replaces ``--out``, so a kill never leaves new tables beside an old summary or stale PNGs.
 """
 
 from __future__ import annotations
 
 import csv
+import fnmatch
 import json
 import math
 from collections.abc import Sequence
@@ -18,15 +24,44 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from scipy import stats
 
+from evaluation.outputs import staged
 from evaluation.plotting import pyplot as _plt
 
 if TYPE_CHECKING:
     from evaluation.compare import Args, JobResult, Outcome
 
-__all__ = ["PolicyStats", "mean_ci", "paired_gap", "summarize", "write_all"]
+__all__ = [
+    "MIN_SEEDS",
+    "OWNED_FILES",
+    "PolicyStats",
+    "dumps_json",
+    "mean_ci",
+    "paired_gap",
+    "positive_ci",
+    "summarize",
+    "write_all",
+]
 
 ALLOCATION_PANELS = 4
 """Policies shown in the allocation plot (reference, agents, then schemes in order)."""
+MIN_SEEDS = 5
+"""Below this many seeds the report warns that its intervals are rough."""
+OWNED_FILES = (
+    "results.csv",
+    "results.json",
+    "summary.md",
+    "config.json",
+    "per_cycle.npz",
+    "cost_by_scheme_*.png",
+    "cost_vs_*.png",
+    "cdf_cost_*.png",
+    "allocation_*.png",
+)
+"""Name patterns of the files a comparison writes (others in ``--out`` are left alone)."""
+
+
+def _owned(name: str) -> bool:
+    return any(fnmatch.fnmatchcase(name, pat) for pat in OWNED_FILES)
 
 
 # --------------------------------------------------------------------------------------------
@@ -40,6 +75,49 @@ def mean_ci(x: Sequence[float], level: float = 0.95) -> tuple[float, float]:
         return m, math.nan
     sd = float(a.std(ddof=1))
     return m, float(stats.t.ppf(0.5 + level / 2, a.size - 1) * sd / math.sqrt(a.size))
+
+
+def positive_ci(x: Sequence[float], level: float = 0.95) -> tuple[float, float, float]:
+    """Mean and 95% interval ``(m, lo, hi)`` of a mean of nonnegative numbers, in log space.
+
+    The delta method gives ``log m`` the standard error ``se / m`` (``se`` the standard
+    error of the mean), so the interval is ``m exp(-+ t se / m)``: positive, asymmetric,
+    and the plain t-interval to first order when ``se << m``. NaN bounds for one sample;
+    ``(0, 0, 0)`` when every value is 0."""
+    a = np.asarray(x, dtype=float)
+    if a.size == 0:
+        return math.nan, math.nan, math.nan
+    if np.any(a < 0):
+        raise ValueError("positive_ci wants nonnegative values")
+    m = float(a.mean())
+    if a.size < 2:
+        return m, math.nan, math.nan
+    if m == 0:
+        return 0.0, 0.0, 0.0
+    se = float(a.std(ddof=1)) / math.sqrt(a.size)
+    factor = math.exp(float(stats.t.ppf(0.5 + level / 2, a.size - 1)) * se / m)
+    return m, m / factor, m * factor
+
+
+def dumps_json(obj: Any, indent: int | None = 1) -> str:
+    """Strict JSON: NaN and infinities become ``null`` (bare ``NaN`` is not JSON)."""
+
+    def clean(v: Any) -> Any:
+        if isinstance(v, float | np.floating):
+            return float(v) if math.isfinite(v) else None
+        if isinstance(v, np.integer | np.bool_):
+            return v.item()
+        if isinstance(v, np.ndarray):
+            return clean(v.tolist())
+        if isinstance(v, dict):
+            return {str(k): clean(x) for k, x in v.items()}
+        if isinstance(v, list | tuple):
+            return [clean(x) for x in v]
+        if isinstance(v, str | int | bool) or v is None:
+            return v
+        return str(v)
+
+    return json.dumps(clean(obj), indent=indent, allow_nan=False)
 
 
 def paired_gap(cost: Sequence[float], ref: Sequence[float]) -> tuple[float, float]:
@@ -70,6 +148,12 @@ class PolicyStats:
     gap_lqr_pct: tuple[float, float] | None
     unstable_fraction: tuple[float, float]
     decision_time_ms: float
+    lqr_ci: tuple[float, float] = (math.nan, math.nan)
+    """95% interval of the mean summed LQR cost (:func:`positive_ci`, stays positive)."""
+    excess_ci: tuple[float, float] = (math.nan, math.nan)
+    """95% interval of the mean summed excess cost (:func:`positive_ci`)."""
+    scenario_name: str = ""
+    """The scenario's ``name`` (plots and headings); ``scenario`` is the spec as given."""
 
 
 def _groups(rows: Sequence[dict[str, Any]]) -> dict[tuple[str, str], list[dict[str, Any]]]:
@@ -114,6 +198,9 @@ def summarize(rows: Sequence[dict[str, Any]], reference: str) -> list[PolicyStat
                     gap_lqr_pct=gap_l,
                     unstable_fraction=mean_ci([r["unstable_fraction"] for r in rs]),
                     decision_time_ms=1e3 * float(np.mean([r["decision_time_mean_s"] for r in rs])),
+                    lqr_ci=positive_ci(lqr)[1:],
+                    excess_ci=positive_ci(exc)[1:],
+                    scenario_name=str(first.get("scenario_name") or first["scenario"]),
                 )
             )
     return out
@@ -142,13 +229,15 @@ def _sig(x: float, digits: int = 3) -> str:
     return f"{x:.{decimals}f}"
 
 
-def _pm(mh: tuple[float, float], digits: int = 3) -> str:
-    m, h = mh
-    if not math.isfinite(h):
+def _ci(m: float, lo_hi: tuple[float, float], digits: int = 3) -> str:
+    """``m [lo, hi]`` with ``digits`` significant digits of the mean (just ``m`` without an
+    interval)."""
+    lo, hi = lo_hi
+    if not (math.isfinite(lo) and math.isfinite(hi)):
         return _sig(m, digits)
     mag = math.floor(math.log10(abs(m))) if m != 0 and math.isfinite(m) else 0
     decimals = max(0, digits - 1 - mag)
-    return f"{m:.{decimals}f} ± {h:.{decimals}f}"
+    return f"{m:.{decimals}f} [{lo:.{decimals}f}, {hi:.{decimals}f}]"
 
 
 def _gap(g: tuple[float, float] | None) -> str:
@@ -209,9 +298,12 @@ def summary_table(st: Sequence[PolicyStats], reference: str) -> list[str]:
     ]
     for s in sorted(st, key=lambda s: (s.excess[0], s.policy)):
         unst = (100 * s.unstable_fraction[0], 100 * s.unstable_fraction[1])
-        unst_text = _pm(unst, 2) if unst[0] > 0 else "0"
+        # A fraction: the t-interval clipped to [0, 100]%.
+        lo, hi = max(0.0, unst[0] - unst[1]), min(100.0, unst[0] + unst[1])
+        unst_text = _ci(unst[0], (lo, hi), 2) if unst[0] > 0 else "0"
         lines.append(
-            f"| {s.policy} | {'yes' if s.privileged else 'no'} | {_pm(s.lqr)} | {_pm(s.excess)} "
+            f"| {s.policy} | {'yes' if s.privileged else 'no'} | {_ci(s.lqr[0], s.lqr_ci)} | "
+            f"{_ci(s.excess[0], s.excess_ci)} "
             f"| {_gap(s.gap_excess_pct)} | {_gap(s.gap_lqr_pct)} | {unst_text} | "
             f"{s.decision_time_ms:.3g} |"
         )
@@ -222,17 +314,36 @@ def write_summary(path: Path, args: Args, outcome: Outcome, st: Sequence[PolicyS
     cfg = outcome.config
     seeds = list(args.seeds)
     steps = sorted({r["steps"] for r in outcome.rows})
-    lines = [
-        "# Scheme comparison on common channel traces",
-        "",
-        f"Scenarios: {', '.join(f'`{s}`' for s in args.scenarios)}; "
+    modes = sorted({m["cost_mode"] for m in outcome.meta.values()}) or sorted(
+        {str(r.get("cost_mode")) for r in outcome.rows}
+    )
+    lines = ["# Scheme comparison on common channel traces", ""]
+    if cfg.get("partial"):
+        lines += [
+            f"**PARTIAL: interrupted after {cfg.get('runs_finished')} of "
+            f"{cfg.get('runs_planned')} runs.** Only the finished runs are below; groups "
+            "missing some policy or seed are not comparable with a full report.",
+            "",
+        ]
+    lines += [
+        f"Scenarios: {', '.join(_scenario_label(s, outcome) for s in args.scenarios)}; "
         f"{len(seeds)} seeds ({_seed_text(seeds)}), one channel trace each, shared by every "
         f"policy; {'/'.join(map(str, steps))} cycles per run"
         + (f"; sweep over `{args.sweep.param}`" if args.sweep else "")
-        + f"; cost mode {args.cost_mode or 'of the scenario'}.",
+        + f"; cost mode {', '.join(f'`{m}`' for m in modes)}.",
         "",
+        *_cost_mode_text(modes, {r["policy"] for r in outcome.rows}),
+    ]
+    if len(seeds) < MIN_SEEDS:
+        lines += [
+            f"**Warning: only {len(seeds)} seed(s)**: the intervals below are rough; use at "
+            f"least {MIN_SEEDS} (`--n-seeds`).",
+            "",
+        ]
+    lines += [
         "Costs are summed over the loops and averaged over the cycles of a run, then given as "
-        "mean ± half-width of the 95% Student-t interval over seeds. The *excess* cost is the "
+        "mean [95% interval] over seeds, the interval computed in log space (it stays "
+        "positive, as costs do; see `evaluation.report.positive_ci`). The *excess* cost is the "
         "LQR cost above each loop's full-information floor (what the reward counts, capped at "
         "the unstable penalty per loop-cycle); the summed LQR cost adds the constant floor. "
         f"Gaps to `{args.reference}` are paired: the mean over seeds of the per-seed percent "
@@ -262,13 +373,13 @@ def write_summary(path: Path, args: Args, outcome: Outcome, st: Sequence[PolicyS
         groups.setdefault((s.scenario, repr(s.value)), []).append(s)
     for (scenario, _), group in groups.items():
         first = group[0]
-        title = f"## `{scenario}`"
+        title = f"## {_scenario_label(scenario, outcome)}"
         if first.param:
             title += f", {first.param} = {format_value(first.param, first.value)}"
         title += f" (K = {first.n_loops}, {first.n_seeds} seeds)"
         lines += [title, "", *summary_table(group, args.reference), ""]
     if args.sweep is not None and len(args.sweep.values) > 1:
-        lines += _sweep_table(st, args)
+        lines += _sweep_table(st, args, outcome)
     files = [p.name for p in outcome.files] if outcome.files else []
     v = cfg["versions"]
     git = cfg.get("git", {})
@@ -291,6 +402,52 @@ def write_summary(path: Path, args: Args, outcome: Outcome, st: Sequence[PolicyS
     path.write_text("\n".join(lines))
 
 
+def _name(scenario: str, outcome: Outcome) -> str:
+    """The scenario's ``name`` (unique among the compared ones), else the spec as given."""
+    for (spec, _), m in outcome.meta.items():
+        if spec == scenario:
+            return str(m["name"])
+    return scenario
+
+
+def _scenario_label(scenario: str, outcome: Outcome) -> str:
+    name = _name(scenario, outcome)
+    return f"`{name}`" if name == scenario else f"`{name}` (`{scenario}`)"
+
+
+COST_MODE_TEXT = {
+    "stationary": "the paper's bound (eq. (9)) on each cycle's task bits",
+    "dynamic": "the entropy-power recursion (the cost depends on earlier cycles)",
+    "simulated": "simulated quantized control loops (`sc3env/plant_sim.py`), measured",
+}
+
+
+def _cost_mode_text(modes: Sequence[str], policies: set[str]) -> list[str]:
+    """What each cost mode scores, and where a scheme optimizes a stand-in for it."""
+    lines = []
+    for mode in modes:
+        what = COST_MODE_TEXT.get(mode, "a registered cost model")
+        text = f"Cost mode `{mode}`: every run is scored on {what}."
+        if mode == "simulated":
+            opt = [p for p in ("JointOptimal", "PerLoopOptimal") if p in policies]
+            if opt:
+                names = " and ".join(f"`{p}`" for p in opt)
+                one = len(opt) == 1
+                text += (
+                    f" {names} optimize{'s' if one else ''} the stationary bound, a stand-in "
+                    f"for the simulated cost {'it is' if one else 'they are'} scored on (that "
+                    f"cost has no closed form): {'it is' if one else 'they are'} not the "
+                    "optimum of this score, and a gap to it may be negative."
+                )
+        elif mode == "dynamic" and "JointOptimal" in policies:
+            text += (
+                " `JointOptimal` is myopic here: it minimizes the next cycle's cost, not the "
+                "episode's, so a policy that plans ahead can beat it."
+            )
+        lines += [text, ""]
+    return lines
+
+
 def _seed_text(seeds: Sequence[int]) -> str:
     s = sorted(seeds)
     if s == list(range(s[0], s[0] + len(s))) and len(s) > 2:
@@ -298,7 +455,7 @@ def _seed_text(seeds: Sequence[int]) -> str:
     return ", ".join(map(str, s))
 
 
-def _sweep_table(st: Sequence[PolicyStats], args: Args) -> list[str]:
+def _sweep_table(st: Sequence[PolicyStats], args: Args, outcome: Outcome) -> list[str]:
     """Excess cost (mean ± CI) with one row per policy and one column per swept value."""
     assert args.sweep is not None
     lines = []
@@ -308,13 +465,19 @@ def _sweep_table(st: Sequence[PolicyStats], args: Args) -> list[str]:
         vals = args.sweep.values
         head = " | ".join(format_value(args.sweep.param, v) for v in vals)
         lines += [
-            f"## `{scenario}`: summed excess cost against {args.sweep.param}",
+            f"## {_scenario_label(scenario, outcome)}: summed excess cost against "
+            f"{args.sweep.param}",
             "",
             f"| Scheme | {head} |",
             "|---|" + "--:|" * len(vals),
         ]
         for p in policies:
-            cells = [_pm(cell[(p, repr(v))].excess) if (p, repr(v)) in cell else "—" for v in vals]
+            cells = [
+                _ci(cell[(p, repr(v))].excess[0], cell[(p, repr(v))].excess_ci)
+                if (p, repr(v)) in cell
+                else "—"
+                for v in vals
+            ]
             lines.append(f"| {p} | " + " | ".join(cells) + " |")
         lines.append("")
     return lines
@@ -377,22 +540,24 @@ def plot_cost_by_scheme(
                 s = cell.get((p, v))
                 if s is None:
                     continue
-                m, h = getattr(s, key)
+                m = getattr(s, key)[0]
+                lo, hi = getattr(s, f"{key}_ci")
                 means.append(m)
-                errs.append(h if math.isfinite(h) else 0.0)
+                errs.append((m - lo, hi - m) if math.isfinite(lo) else (0.0, 0.0))
                 xs.append(i + (j - (len(values) - 1) / 2) * width)
                 allv.append(m)
             first = next(s for s in sub if repr(s.value) == v)
             lab = (
                 f"{first.param} = {format_value(first.param, first.value)}" if first.param else None
             )
-            ax.bar(xs, means, width=width * 0.95, yerr=errs, capsize=3, label=lab)
+            yerr = np.array(errs, dtype=float).reshape(-1, 2).T
+            ax.bar(xs, means, width=width * 0.95, yerr=yerr, capsize=3, label=lab)
         _log_if_spread(ax, allv)
         ax.set_xticks(range(len(policies)), policies, rotation=30, ha="right")
         ax.set_ylabel(label)
         ax.set_title(label.split(" (")[0])
     n = sub[0].n_seeds
-    fig.suptitle(f"{scenario}: cost by scheme (mean and 95% CI over {n} seeds)")
+    fig.suptitle(f"{_name(scenario, outcome)}: cost by scheme (mean and 95% CI over {n} seeds)")
     if len(values) > 1:
         handles, labels = axes[0].get_legend_handles_labels()
         fig.legend(handles, labels, loc="outside lower center", ncol=len(values))
@@ -422,20 +587,22 @@ def plot_cost_vs_param(
         dodge = (policies.index(p) - (len(policies) - 1) / 2) * 0.012
         x = [_dodge(xs_all[order[repr(v)]], dodge, numeric) for v, _ in pts]
         m = np.array([e[0] for _, e in pts])
-        h = np.array([e[1] if math.isfinite(e[1]) else 0.0 for _, e in pts])
+        ci = {repr(s.value): s.excess_ci for s in sub if s.policy == p}
+        lo = np.array([ci[repr(v)][0] for v, _ in pts])
+        hi = np.array([ci[repr(v)][1] for v, _ in pts])
+        lo, hi = np.where(np.isfinite(lo), lo, m), np.where(np.isfinite(hi), hi, m)
         allv += list(m)
         ax.plot(x, m, marker="o", color=colors[p], label=p)
-        bands.append((x, m - h, m + h, colors[p]))
+        bands.append((x, m, lo, hi, colors[p]))
     _log_if_spread(ax, allv)
     if ax.get_yscale() == "log":
         # A lower bound at or below zero would drag a log axis down: clip it at the axis.
         pos = [v for v in allv if v > 0]
         bottom = min(pos) / 3
-        ax.set_ylim(bottom, max(max(b[2]) for b in bands) * 1.5)
+        ax.set_ylim(bottom, max(max(b[3]) for b in bands) * 1.5)
     else:
         bottom = -np.inf
-    for x, lo, hi, color in bands:
-        m = (lo + hi) / 2
+    for x, m, lo, hi, color in bands:
         err = np.vstack([m - np.maximum(lo, bottom), hi - m])
         ax.errorbar(x, m, yerr=err, fmt="none", ecolor=color, capsize=3, alpha=0.8)
     if numeric:
@@ -449,7 +616,9 @@ def plot_cost_vs_param(
     ax.set_xlabel(_param_label(args.sweep.param))
     ax.set_ylabel("summed excess cost (mean over cycles)")
     n = sub[0].n_seeds
-    ax.set_title(f"{scenario}: excess cost vs {args.sweep.param} (mean, 95% CI, {n} seeds)")
+    ax.set_title(
+        f"{_name(scenario, outcome)}: excess cost vs {args.sweep.param} (mean, 95% CI, {n} seeds)"
+    )
     ax.legend()
     fig.tight_layout()
     fig.savefig(path, metadata=_png_metadata(outcome))
@@ -481,6 +650,8 @@ def plot_cdf(
     """Empirical CDF of the per-cycle summed excess cost, pooled over seeds."""
     plt = _plt()
     sel = [r for r in results if r.row["scenario"] == scenario and repr(r.row["value"]) == value]
+    if not sel:  # a partial run may have none
+        return
     policies = list(dict.fromkeys(r.row["policy"] for r in sel))
     colors = _colors(policies)
     fig, ax = plt.subplots(figsize=(6.5, 4.2))
@@ -499,7 +670,7 @@ def plot_cdf(
     n_seeds = len({r.row["seed"] for r in sel})
     what = f", {first['param']} = {format_value(first['param'], first['value'])}"
     ax.set_title(
-        f"{scenario}{what if first['param'] else ''}: CDF over "
+        f"{_name(scenario, outcome)}{what if first['param'] else ''}: CDF over "
         f"{n_seeds} seeds × {first['steps']} cycles"
     )
     ax.legend(loc="lower right")
@@ -517,27 +688,41 @@ def plot_allocation(
     reference: str,
     outcome: Outcome,
 ) -> None:
-    """Stacked per-loop bandwidth (UL solid, DL hatched) over one trace, a few policies."""
+    """Stacked per-loop bandwidth (UL solid, DL hatched) over one trace, a few policies; with
+    a shared CPU a second column stacks each loop's share of the pool."""
     plt = _plt()
-    sel = {
-        r.row["policy"]: r
-        for r in results
-        if r.row["scenario"] == scenario and repr(r.row["value"]) == value and r.row["seed"] == seed
-    }
+    here = [r for r in results if r.row["scenario"] == scenario and repr(r.row["value"]) == value]
+    if not here:  # a partial run may have none
+        return
+    if seed not in {r.row["seed"] for r in here}:
+        seed = min(r.row["seed"] for r in here)
+    sel = {r.row["policy"]: r for r in here if r.row["seed"] == seed}
     order = [reference] if reference in sel else []
     order += [p for p, r in sel.items() if r.row["kind"] == "agent" and p not in order]
     order += [p for p in sel if p not in order]
     order = order[:ALLOCATION_PANELS]
     k = sel[order[0]].bandwidth_ul_hz.shape[1]
+    meta = outcome.meta.get((scenario, value), {})
+    cpu = bool(meta.get("cpu_shared")) and all(sel[p].cpu_hz is not None for p in order)
     cmap = plt.get_cmap("tab10")
     fig, axes = plt.subplots(
         len(order),
-        1,
-        figsize=(9, 1.8 * len(order) + 0.8),
+        2 if cpu else 1,
+        figsize=(14 if cpu else 9, 1.8 * len(order) + 0.8),
         sharex=True,
         squeeze=False,
         layout="constrained",
     )
+    if cpu:
+        for ax, p in zip(axes[:, 1], order, strict=True):
+            f = np.asarray(sel[p].cpu_hz, dtype=float) / 1e9
+            t = np.arange(f.shape[0])
+            ax.stackplot(t, *f.T, colors=[cmap(j % 10) for j in range(k)], linewidth=0)
+            ax.set_ylim(0, float(f.sum(axis=1).max()) * 1.05)
+            ax.set_ylabel("CPU (GHz)")
+            ax.set_title(f"{p}: shared CPU split", fontsize=9)
+            ax.grid(False)
+        axes[-1, 1].set_xlabel("control cycle")
     for ax, p in zip(axes[:, 0], order, strict=True):
         r = sel[p]
         t = np.arange(r.bandwidth_ul_hz.shape[0])
@@ -583,8 +768,9 @@ def plot_allocation(
         else ""
     )
     fig.suptitle(
-        f"{scenario}{what}, seed {seed}: per-loop bandwidth\n"
-        "(UL solid, DL hatched; ticks above: unstable loop-cycles)",
+        f"{_name(scenario, outcome)}{what}, seed {seed}: per-loop bandwidth"
+        + (" and shared CPU" if cpu else "")
+        + "\n(UL solid, DL hatched; ticks above: unstable loop-cycles)",
         fontsize=10,
     )
     fig.savefig(path, metadata=_png_metadata(outcome))
@@ -595,26 +781,39 @@ def plot_allocation(
 # Everything
 # --------------------------------------------------------------------------------------------
 def write_all(args: Args, outcome: Outcome) -> list[Path]:
-    """Write every output file of the comparison; returns their paths."""
+    """Write every output file of the comparison, as a unit; returns their final paths.
+
+    Everything is written into a staging folder beside ``args.out``, which then replaces it
+    (:func:`evaluation.outputs.staged`): files of an earlier report never survive beside
+    these (``--no-plots`` leaves no stale PNGs), and a kill leaves the earlier report whole.
+    """
+    final = Path(args.out)
+    with staged(final, _owned) as tmp:
+        names = _write_files(tmp, args, outcome)
+    outcome.files = [final / n for n in names]
+    return outcome.files
+
+
+def _write_files(out: Path, args: Args, outcome: Outcome) -> list[str]:
     from evaluation.compare import COLUMNS
 
-    out = args.out
     cfg = outcome.config
-    files: list[Path] = []
+    names: list[str] = []
 
     def add(name: str) -> Path:
-        p = out / name
-        files.append(p)
-        return p
+        names.append(name)
+        return out / name
 
-    add("config.json").write_text(json.dumps(cfg, indent=2, default=str) + "\n")
+    add("config.json").write_text(dumps_json(cfg, indent=2) + "\n")
     write_csv(add("results.csv"), outcome.rows, COLUMNS)
-    rows_json = []
-    for r in outcome.results:
-        job_kw = r.row | {"per_loop": r.per_loop}
-        rows_json.append(job_kw)
-    payload = {"config": cfg, "columns": list(COLUMNS), "rows": rows_json}
-    add("results.json").write_text(json.dumps(payload, indent=1, default=str) + "\n")
+    rows_json = [r.row | {"per_loop": r.per_loop} for r in outcome.results]
+    payload = {
+        "config": cfg,
+        "columns": list(COLUMNS),
+        "partial": bool(cfg.get("partial")),
+        "rows": rows_json,
+    }
+    add("results.json").write_text(dumps_json(payload) + "\n")
     steps = max(r.cycle_excess.shape[0] for r in outcome.results)
 
     def pad(a: np.ndarray) -> np.ndarray:
@@ -630,26 +829,32 @@ def write_all(args: Args, outcome: Outcome) -> list[Path]:
     )
     st = summarize(outcome.rows, args.reference)
     if args.plots:
-        values = [repr(v) for v in (args.sweep.values if args.sweep else ("",))]
-        for scenario in args.scenarios:
-            s = _slug(scenario)
+        raws = args.sweep.values if args.sweep else ("",)
+        values = [repr(v) for v in raws]
+        done = {r.row["scenario"] for r in outcome.results}
+        for scenario in (s for s in args.scenarios if s in done):
+            s = _slug(_name(scenario, outcome))
             plot_cost_by_scheme(add(f"cost_by_scheme_{s}.png"), st, scenario, args, outcome)
             if args.sweep is not None and len(args.sweep.values) > 1:
                 name = f"cost_vs_{_slug(args.sweep.param)}_{s}.png"
                 plot_cost_vs_param(add(name), st, scenario, args, outcome)
-            for v, raw in zip(values, args.sweep.values if args.sweep else ("",), strict=True):
+            have = {repr(r.row["value"]) for r in outcome.results if r.row["scenario"] == scenario}
+            for v, raw in zip(values, raws, strict=True):
+                if v not in have:
+                    continue
                 suffix = f"_{_slug(args.sweep.param)}_{_slug(raw)}" if args.sweep else ""
                 plot_cdf(add(f"cdf_cost_{s}{suffix}.png"), outcome.results, scenario, v, outcome)
+            first = next(v for v in values if v in have)
             plot_allocation(
                 add(f"allocation_{s}.png"),
                 outcome.results,
                 scenario,
-                values[0],
+                first,
                 args.seeds[0],
                 args.reference,
                 outcome,
             )
     summary = add("summary.md")
-    outcome.files = files
+    outcome.files = [Path(args.out) / n for n in names]
     write_summary(summary, args, outcome, st)
-    return files
+    return names

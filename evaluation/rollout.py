@@ -38,6 +38,8 @@ class EpisodeResult:
     task_bits: np.ndarray
     decision_time_s: np.ndarray
     extra: dict[str, Any] = field(default_factory=dict)
+    cpu_hz: np.ndarray | None = None
+    """``(steps, K)`` CPU frequency each loop computed at (its own, or its pool share)."""
 
     @property
     def n_loops(self) -> int:
@@ -45,7 +47,8 @@ class EpisodeResult:
 
     @property
     def summed_excess_cost(self) -> float:
-        """Sum over loops, mean over cycles: the quantity the reward counts (times -K)."""
+        """Sum over loops, mean over cycles (the env's reward is minus this over K, capped
+        loop-cycles included)."""
         return float(self.excess_cost.sum(axis=1).mean())
 
     @property
@@ -81,6 +84,7 @@ def run_episode(
                 "bandwidth_ul_hz",
                 "bandwidth_dl_hz",
                 "task_bits",
+                "cpu_hz",
             )
         }
         rewards, times = [], []

@@ -44,8 +44,8 @@ gymnasium.register(
 )
 
 __all__ = [
-    "ENV_ID",
     "Allocation",
+    "ENV_ID",
     "LoopConfig",
     "MultiLoopEnv",
     "MultiLoopVectorEnv",

@@ -33,6 +33,10 @@ UL fractions clip to the interval).
 
 from __future__ import annotations
 
+import numbers
+from collections.abc import Mapping
+from typing import Any
+
 import numpy as np
 
 __all__ = [
@@ -44,6 +48,7 @@ __all__ = [
     "action_slices",
     "action_to_allocation",
     "allocation_to_action",
+    "as_action_array",
     "bandwidth_map",
     "reachable_ranges",
     "softmax",
@@ -121,8 +126,32 @@ def softmax(x: np.ndarray) -> np.ndarray:
     return e / e.sum(axis=-1, keepdims=True)
 
 
+def as_action_array(action: Any) -> np.ndarray:
+    """``action`` as a float64 array, refusing what is not an array of real numbers.
+
+    ``np.asarray(x, dtype=float)`` would silently drop the imaginary part of a complex
+    action, parse numeric strings (``"0.5"``), take booleans as 0/1, and raise ``TypeError``
+    for a dict: each is a caller's bug, so each raises ``ValueError`` here, naming the type.
+    """
+    if isinstance(action, Mapping | str | bytes) or action is None:
+        raise ValueError(f"action must be an array of real numbers, got a {type(action).__name__}")
+    try:
+        a = np.asarray(action)
+    except (TypeError, ValueError) as err:  # ragged nesting and the like
+        raise ValueError(f"action must be an array of real numbers ({err})") from None
+    if a.dtype.kind == "O":  # mixed Python objects: numbers only
+        flat = a.ravel().tolist()
+        if not all(isinstance(v, numbers.Real) and not isinstance(v, bool) for v in flat):
+            bad = next(v for v in flat if not isinstance(v, numbers.Real) or isinstance(v, bool))
+            raise ValueError(f"action must hold real numbers, got {type(bad).__name__} {bad!r}")
+        a = a.astype(np.float64)
+    elif a.dtype.kind not in "iuf":
+        raise ValueError(f"action must hold real numbers, got dtype {a.dtype} ({a.dtype.kind})")
+    return a.astype(np.float64, copy=False)
+
+
 def _check(action: np.ndarray | list, size: int) -> np.ndarray:
-    a = np.asarray(action, dtype=np.float64)
+    a = as_action_array(action)
     if a.ndim == 0 or a.shape[-1] != size:
         raise ValueError(f"action must have last dimension {size}, got shape {a.shape}")
     if not np.all(np.isfinite(a)):

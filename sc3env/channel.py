@@ -12,9 +12,11 @@ A link's linear power gain in a cycle is
   distance moved, ``S' = r S + sqrt(1 - r^2) sigma_S w`` with ``r = exp(-v T / d_corr)``
   (so it is static without mobility).
 * ``h``: small-scale fading, unit mean power. Rayleigh: the diffuse gain ``x ~ CN(0, 1)``
-  follows the first-order Gauss-Markov process ``x' = J0(2 pi f_D T) x + sqrt(1 - J0^2) w``
-  with Doppler ``f_D = v f_c / c`` (Jakes' lag-``T`` autocorrelation, one update per block
-  of ``block_cycles`` cycles, ``T`` then the block's duration). Rician:
+  follows the first-order Gauss-Markov (AR(1)) process ``x' = a x + sqrt(1 - a^2) w``,
+  ``w ~ CN(0, 1)``, with ``a = J0(2 pi f_D T)`` and Doppler ``f_D = v f_c / c`` (one update
+  per block of ``block_cycles`` cycles, ``T`` then the block's duration). Only the one-lag
+  correlation is Jakes': at lag ``d`` updates the correlation is ``a^d`` (not ``J0`` at lag
+  ``d``), and the power correlation ``a^(2d)``. Rician:
   ``h = sqrt(K/(K+1)) e^{j theta} + sqrt(1/(K+1)) x`` with a LOS phase ``theta`` drawn per
   episode. FDD: UL and DL processes independent; TDD: reciprocal (the DL uses the UL's ``x``,
   ``theta`` and ``S``; path loss still from its own distance).
@@ -46,14 +48,18 @@ from sc3env.link import SPEED_OF_LIGHT_M_PER_S, path_loss_db_paper, path_loss_db
 __all__ = [
     "ChannelParams",
     "ChannelState",
+    "TraceParts",
     "advance",
     "draw_innovations",
+    "estimated_power",
     "initial_sizes",
     "initial_state",
     "initial_state_from",
+    "large_scale_gain",
     "path_loss_db",
     "power_gain",
     "simulate",
+    "small_scale_power",
     "stack_states",
     "step",
 ]
@@ -155,6 +161,16 @@ class ChannelParams:
     def fading_coefficient(self) -> np.ndarray:
         """Gauss-Markov coefficient ``J0(2 pi f_D T_block)`` per fading update, (K,)."""
         return scipy.special.j0(_TWO_PI * self.doppler_hz * self.cycle_s * self.block_cycles)
+
+    @cached_property
+    def cycle_fading_coefficient(self) -> np.ndarray:
+        """Fading correlation per cycle, (K,): :attr:`fading_coefficient` when
+        ``block_cycles = 1`` (then exact: lag ``d`` has ``a^d``); with block fading the
+        process is not AR(1) per cycle and this is the geometric mean ``|a|^(1/block)``."""
+        a = self.fading_coefficient
+        if self.block_cycles == 1:
+            return a
+        return np.abs(a) ** (1.0 / self.block_cycles)
 
     @cached_property
     def shadowing_coefficient(self) -> np.ndarray:
@@ -413,11 +429,32 @@ def _mobility_walk(
     return out, heading, waypoint
 
 
+@dataclass(frozen=True, eq=False)
+class TraceParts:
+    """The factors of a trace's gains ``g = large * |h|^2`` (for CSI models).
+
+    ``large``: linear large-scale gain (path loss and shadowing), ``(C,) + B + (2, K)`` (a
+    read-only broadcast view when it does not vary);
+    ``fading``: the diffuse gain ``x``, ``(C,) + B + (L, K)`` (``None`` without fading);
+    ``los_phase``: ``B + (L, K)``.
+    """
+
+    large: np.ndarray
+    fading: np.ndarray | None
+    los_phase: np.ndarray
+
+
 def simulate(
-    params: ChannelParams, state: ChannelState, normals: np.ndarray, uniforms: np.ndarray
-) -> tuple[ChannelState, np.ndarray]:
+    params: ChannelParams,
+    state: ChannelState,
+    normals: np.ndarray,
+    uniforms: np.ndarray,
+    *,
+    parts: bool = False,
+) -> tuple[ChannelState, np.ndarray] | tuple[ChannelState, np.ndarray, TraceParts]:
     """Advance ``C = normals.shape[0]`` cycles; returns the final state and the power gains
-    of the ``C`` new cycles, ``(C,) + B + (2, K)`` (axis -2: UL, DL).
+    of the ``C`` new cycles, ``(C,) + B + (2, K)`` (axis -2: UL, DL), and with
+    ``parts=True`` also their :class:`TraceParts` (the gains are the same bits either way).
 
     ``normals``/``uniforms`` are ``(C,) + B + (n,)`` (:func:`draw_innovations`, stacked on
     axis 1 for a batch). Cycle ``t`` of the result is the state after ``t + 1`` updates, the
@@ -473,11 +510,59 @@ def simulate(
     else:
         pl = params.static_path_loss_db
         position = state.position_m
-    gains = _gain(params, pl, shadow_trace, fading_trace, state.los_phase, (c, *batch, 2, k))
+    shape = (c, *batch, 2, k)
+    gains = _gain(params, pl, shadow_trace, fading_trace, state.los_phase, shape)
     new_state = ChannelState(
         fading, state.los_phase, shadow, position, heading, waypoint, state.cycle + c
     )
-    return new_state, gains
+    if not parts:
+        return new_state, gains
+    large = np.broadcast_to(_large(pl, shadow_trace), shape)  # a view: often static
+    return new_state, gains, TraceParts(large, fading_trace, state.los_phase)
+
+
+def _large(pl_db: np.ndarray, shadow_db: np.ndarray) -> np.ndarray:
+    return np.exp(np.add(pl_db, shadow_db) * (-math.log(10.0) / 10.0))  # 10^(-dB/10)
+
+
+def small_scale_power(
+    params: ChannelParams, fading: np.ndarray, los_phase: np.ndarray
+) -> np.ndarray:
+    """``|h|^2`` from the diffuse gain ``x`` (Rayleigh: ``|x|^2``; Rician: with the LOS)."""
+    return _small_scale_power(params, fading, los_phase)
+
+
+def estimated_power(
+    params: ChannelParams,
+    large: np.ndarray,
+    fading: np.ndarray,
+    los_phase: np.ndarray,
+    normals: np.ndarray,
+    nmse: float,
+) -> np.ndarray:
+    """The power ``large |hhat|^2`` of an MMSE estimate of the diffuse gain ``x``.
+
+    ``xhat = (1 - e) x + sqrt(e (1 - e)) z`` with ``z ~ CN(0, 1)`` from ``normals`` (pairs
+    (re, im) on the last axis, ``fading.shape[:-2] + (2 L K,)``): then ``xhat ~ CN(0, 1 - e)``
+    and the error ``x - xhat ~ CN(0, e)`` is independent of it (the MMSE estimate from a
+    pilot at SNR ``(1 - e) / e``); the LOS part of a Rician link is known. ``large`` is
+    ``fading.shape[:-2] + (2, K)``; TDD's single estimate serves both links.
+    """
+    z = np.ascontiguousarray(normals).view(np.complex128).reshape(fading.shape)
+    xhat = (1.0 - nmse) * fading + math.sqrt(0.5 * nmse * (1.0 - nmse)) * z
+    return large * _small_scale_power(params, xhat, los_phase)
+
+
+def large_scale_gain(params: ChannelParams, state: ChannelState) -> np.ndarray:
+    """Linear large-scale gains ``B + (2, K)`` (path loss and shadowing) of the state's cycle."""
+    if params.mobility != "none":
+        pl = path_loss_db(
+            params.path_loss_model, params.carrier_hz, np.linalg.norm(state.position_m, axis=-1)
+        )
+    else:
+        pl = params.static_path_loss_db
+    shape = (*state.fading.shape[:-2], 2, params.n_loops)
+    return np.ascontiguousarray(np.broadcast_to(_large(pl, state.shadowing_db), shape))
 
 
 def _small_scale_power(params: ChannelParams, fading: np.ndarray, los_phase: np.ndarray):

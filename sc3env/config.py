@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -20,14 +21,36 @@ from sc3env.link import (
 __all__ = ["LoopConfig"]
 
 
-def _positive(name: str, value: float) -> None:
-    if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+def _is_real(value: Any) -> bool:
+    """A real number: Python or numpy ints/floats, never a bool (``True`` is not 1 s)."""
+    return isinstance(value, numbers.Real) and not isinstance(value, bool | np.bool_)
+
+
+def _positive(name: str, value: float, hi: float = math.inf) -> None:
+    if not (_is_real(value) and math.isfinite(value) and 0 < value <= hi):
+        bound = "" if hi == math.inf else f" and <= {hi:g}"
+        raise ValueError(f"{name} must be a finite number > 0{bound}, got {value!r}")
 
 
 def _nonnegative(name: str, value: float) -> None:
-    if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
+    if not (_is_real(value) and math.isfinite(value) and value >= 0):
         raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+
+
+# Sane upper limits: far beyond any SC3 cell, but small enough that path loss, gains and
+# times stay finite in float64 (1e160 m or 1e300 Hz would underflow the gain to 0).
+_UPPER: dict[str, float] = {
+    "bandwidth_hz": 1e12,
+    "cpu_hz": 1e15,
+    "power_ul_w": 1e6,
+    "power_dl_w": 1e6,
+    "distance_ul_m": 1e8,
+    "distance_dl_m": 1e8,
+    "cycle_s": 3600.0,
+    "alpha_cycles_per_bit": 1e12,
+}
+CARRIER_RANGE_HZ = (1e6, 1e12)
+"""Carrier frequencies accepted (1 MHz to 1 THz)."""
 
 
 @dataclass(frozen=True)
@@ -79,31 +102,38 @@ class LoopConfig:
     """Optional plant the four control numbers were derived from (checked for agreement)."""
 
     def __post_init__(self) -> None:
-        for name in (
-            "bandwidth_hz",
-            "cpu_hz",
-            "power_ul_w",
-            "power_dl_w",
-            "carrier_hz",
-            "distance_ul_m",
-            "distance_dl_m",
-            "cycle_s",
-            "alpha_cycles_per_bit",
-        ):
-            _positive(name, getattr(self, name))
+        # numpy scalars are numbers: store them as Python ones (JSON, hashing, repr).
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, np.integer | np.floating):
+                object.__setattr__(self, f.name, v.item())
+        for name, hi in _UPPER.items():
+            _positive(name, getattr(self, name), hi)
+        fc = self.carrier_hz
+        lo, hi = CARRIER_RANGE_HZ
+        if not (_is_real(fc) and math.isfinite(fc) and lo <= fc <= hi):
+            raise ValueError(f"carrier_hz must be a number in [{lo:g}, {hi:g}] Hz, got {fc!r}")
         n0 = self.noise_psd_dbm_per_hz
-        if not (isinstance(n0, int | float) and math.isfinite(n0) and -250.0 <= n0 <= 0.0):
+        if not (_is_real(n0) and math.isfinite(n0) and -250.0 <= n0 <= 0.0):
             raise ValueError(f"noise_psd_dbm_per_hz must be in [-250, 0] dBm/Hz, got {n0!r}")
-        if not (isinstance(self.rho, int | float) and 0.0 < self.rho < 1.0):
+        if not (_is_real(self.rho) and 0.0 < self.rho < 1.0):
             raise ValueError(f"rho must be in the open interval (0, 1), got {self.rho!r}")
         if isinstance(self.n_state, bool) or not isinstance(self.n_state, int | np.integer):
             raise ValueError(f"n_state must be a positive integer, got {self.n_state!r}")
         if self.n_state < 1:
             raise ValueError(f"n_state must be a positive integer >= 1, got {self.n_state!r}")
-        if not (isinstance(self.log2_det_a, int | float) and math.isfinite(self.log2_det_a)):
+        if not (_is_real(self.log2_det_a) and math.isfinite(self.log2_det_a)):
             raise ValueError(f"log2_det_a must be a finite number, got {self.log2_det_a!r}")
         _nonnegative("lqr_scale", self.lqr_scale)
         _nonnegative("lqr_floor", self.lqr_floor)
+        # The ranges above keep these finite; check anyway, a NaN here would reach the times.
+        for name, link in (("distance_ul_m", "ul"), ("distance_dl_m", "dl")):
+            c = getattr(self, f"snr_coef_{link}_hz")
+            if not (math.isfinite(c) and c > 0):
+                raise ValueError(
+                    f"{name}={getattr(self, name)!r} with carrier_hz={fc!r} gives a path gain "
+                    f"that is not a finite positive number (SNR coefficient {c!r})"
+                )
         if self.plant is not None:
             if not isinstance(self.plant, Plant):
                 raise ValueError(f"plant must be a sc3env.Plant or None, got {type(self.plant)}")

@@ -29,6 +29,7 @@ from sc3env.action import (
     action_slices,
     action_to_allocation,
     allocation_to_action,
+    as_action_array,
     bandwidth_map,
     softmax,
 )
@@ -41,6 +42,7 @@ from sc3env.scenario import COST_MODES, Scenario
 __all__ = [
     "GAIN_SPAN_DB",
     "INFO_KEYS",
+    "MAX_CSI_DELAY",
     "STATIC_FEATURES",
     "CostModel",
     "DynamicCost",
@@ -54,6 +56,9 @@ _LN2 = math.log(2.0)
 
 GAIN_SPAN_DB = 50.0
 """Observed gains are ``clip((10 log10 g - center_db) / GAIN_SPAN_DB, -1, 1)``."""
+
+MAX_CSI_DELAY = 16
+"""Largest ``csi_delay`` (and ``csi_history``); the age feature is ``age / MAX_CSI_DELAY``."""
 
 MAX_CHUNK_CYCLES = 1024
 """Channel traces are generated this many cycles at a time (the whole episode if shorter)."""
@@ -359,8 +364,8 @@ def _check_action(action: Any, shape: tuple[int, ...]) -> np.ndarray:
     """
     if type(action) is np.ndarray and action.dtype in _FLOAT_DTYPES:
         a = action
-    else:
-        a = np.array(action, dtype=np.float64)
+    else:  # refuses complex, string, bool, dict and None actions (ValueError)
+        a = np.array(as_action_array(action), dtype=np.float64)
     if a.shape != shape:
         raise ValueError(f"action must have shape {shape}, got {a.shape}")
     if a.ndim == 1:  # one env: builtins on a short list beat numpy reductions
@@ -409,7 +414,12 @@ class _Core:
         self.center_db = float(center_db)
         self.chunk_cycles = min(self.horizon + 1, MAX_CHUNK_CYCLES)
         self._static = _static_features(scenario, c)
-        self.n_obs = 2 * k + self._static.size + self.cost.obs_features * k
+        self._init_csi(scenario)
+        n_base = 2 * k + self._static.size + self.cost.obs_features * k
+        self._cost_obs = slice(2 * k + self._static.size, n_base)
+        # The CSI blocks (age, history) come last: the default layout is today's.
+        self._csi_obs = slice(n_base, n_base + self.n_csi_obs)
+        self.n_obs = n_base + self.n_csi_obs
         template = np.zeros((*batch, self.n_obs), dtype=np.float32)
         template[..., 2 * k : 2 * k + self._static.size] = self._static
         self._obs_template = template
@@ -457,6 +467,33 @@ class _Core:
 
     _VIEWS = ("_u", "_v", "_inv_u", "_inv_d", "_gains_ul", "_gains_dl")
 
+    def _init_csi(self, scenario: Scenario) -> None:
+        """CSI settings (``docs/csi.md``): delay, errors, history and the observation blocks."""
+        self.csi_delay = int(scenario.csi_delay)
+        self.csi_history = int(scenario.csi_history)
+        self.csi_noise_std_db = float(scenario.csi_noise_std_db)
+        self.csi_nmse = float(scenario.csi_estimation_nmse)
+        if self.csi_nmse > 0 and self.params.fading == "none":
+            raise ValueError(
+                "csi_estimation_nmse > 0 needs small-scale fading ('rayleigh' or 'rician'): "
+                "it is the error of an estimate of the diffuse fading"
+            )
+        flag = scenario.csi_age_feature
+        if flag is None:  # opt-in: the default observation stays what agents were trained on
+            flag = bool(
+                self.csi_delay or self.csi_history or self.csi_noise_std_db or self.csi_nmse
+            )
+        self.csi_age_feature = bool(flag)
+        self.n_csi_obs = (self.k if flag else 0) + 2 * self.k * self.csi_history
+        # Measured rows before a chunk's first one that observations may still show.
+        self._csi_pad = self.csi_delay + self.csi_history
+        # Large-scale gains are kept per cycle only where they vary (mobility, shadowing).
+        self._large_varies = self.params.mobility != "none" or self.params.shadowing_varies
+        nl = self.params.n_fading_links
+        self._csi_normals = (2 * nl * self.k if self.csi_nmse > 0 else 0) + (
+            2 * self.k if self.csi_noise_std_db > 0 else 0
+        )
+
     def _make_views(self) -> None:
         """Views into the scratch buffers and the chunk's gains (made once, not per step)."""
         k = self.k
@@ -486,6 +523,11 @@ class _Core:
         # trace) depends on the seed only, never on actions.
         seeds = [rng.integers(0, 2**63, size=2) for rng in rngs]
         self._ch_rngs = [np.random.default_rng(int(s[0])) for s in seeds]
+        # CSI errors: a stream of their own (a child of the channel's seed), so that CSI
+        # settings never move the channel and np_random is consumed as without them.
+        self._csi_rngs = [
+            np.random.default_rng(np.random.SeedSequence(int(s[0]), spawn_key=(1,))) for s in seeds
+        ]
         if type(self.cost).reset is CostModel.reset:  # a model without randomness
             cost_rngs: list[np.random.Generator] = []
         else:
@@ -495,6 +537,10 @@ class _Core:
         state = ch.initial_state_from(self.params, n0, m0)
         self._ch_state = state
         gain0 = ch.power_gain(self.params, state).reshape((*self.batch, 2 * self.k))
+        large0 = ch.large_scale_gain(self.params, state)
+        self._meas = None  # measured CSI rows (the first chunk measures cycle 0 too)
+        self._first_parts = (large0, state.fading, state.los_phase)
+        self._abs0 = 0  # episode cycle of the chunk's row 0
         self._start_chunk(gain0, normals, uniforms)
         self.cost.reset(cost_rngs)
         self.t = 0
@@ -503,13 +549,13 @@ class _Core:
 
     def _draw(self, n_init: int = 0, m_init: int = 0) -> tuple[tuple[np.ndarray, ...], ...]:
         """One batch of normals and one of uniforms per env: ``n_init`` / ``m_init`` for an
-        initial state first, then a chunk's innovations (and CSI noise), cycle-major.
+        initial state first, then a chunk's innovations, cycle-major.
 
         Returns ``((init normals B + (n_init,), init uniforms), (chunk normals (C,) + B +
         (nn + csi,), chunk uniforms (C,) + B + (nu,)))``.
         """
         nn, nu = self.params.innovation_sizes
-        csi = 2 * self.k if self.scenario.csi_noise_std_db > 0 else 0
+        csi = 0  # CSI noise has its own stream (_draw_csi); the channel draws only its own
         c = self.chunk_cycles
         rngs = self._ch_rngs
         if not self.batch:
@@ -534,6 +580,44 @@ class _Core:
         )
         return init, chunk
 
+    def _draw_csi(self, rows: int) -> np.ndarray:
+        """CSI-error normals of ``rows`` cycles, ``(rows,) + B + (n,)``, from each env's CSI
+        stream (a batch fills row by row: the same numbers as single envs)."""
+        n = self._csi_normals
+        if not self.batch:
+            return self._csi_rngs[0].standard_normal(rows * n).reshape(rows, n)
+        out = np.empty((len(self._csi_rngs), rows * n))
+        for r, xs in zip(self._csi_rngs, out, strict=True):
+            r.standard_normal(out=xs)
+        return out.reshape(len(self._csi_rngs), rows, n).transpose(1, 0, 2)
+
+    def _measure(
+        self,
+        gains: np.ndarray,
+        large: np.ndarray,
+        fading: np.ndarray | None,
+        los_phase: np.ndarray,
+    ) -> np.ndarray:
+        """Normalized observed gains (float64, in [-1, 1]) of cycles ``(R,) + B + (2K,)``."""
+        rows = gains.shape[0]
+        seen_g = gains
+        z = self._draw_csi(rows) if self._csi_normals else None
+        col = 0
+        if self.csi_nmse > 0:
+            n_est = 2 * self.params.n_fading_links * self.k
+            seen_g = ch.estimated_power(
+                self.params, large, fading, los_phase, z[..., :n_est], self.csi_nmse
+            ).reshape(gains.shape)
+            col = n_est
+        seen_db = 10.0 * np.log10(np.maximum(seen_g, 1e-300))
+        if self.csi_noise_std_db > 0:
+            seen_db = seen_db + self.csi_noise_std_db * z[..., col:]
+        seen = np.subtract(seen_db, self.center_db, out=seen_db)
+        np.divide(seen, GAIN_SPAN_DB, out=seen)
+        np.maximum(seen, -1.0, out=seen)
+        np.minimum(seen, 1.0, out=seen)
+        return seen
+
     def _start_chunk(
         self,
         gain_before: np.ndarray,
@@ -546,42 +630,99 @@ class _Core:
             _, (normals, uniforms) = self._draw()
         n = self.chunk_cycles
         nn, nu = self.params.innovation_sizes
-        self._ch_state, gains = ch.simulate(
-            self.params, self._ch_state, normals[..., :nn], uniforms[..., :nu]
+        self._ch_state, gains, parts = ch.simulate(
+            self.params, self._ch_state, normals[..., :nn], uniforms[..., :nu], parts=True
         )
         gains = gains.reshape((n, *self.batch, 2 * self.k))
+        meas_new = self._measure(gains, parts.large, parts.fading, parts.los_phase)
+        pad = self._csi_pad
+        if self._meas is None:  # episode start: measure cycle 0, shown for earlier cycles too
+            large0, fading0, los0 = self._first_parts
+            m0 = self._measure(gain_before[None], large0[None], fading0[None], los0)
+            self._meas = np.concatenate([np.repeat(m0, pad + 1, axis=0), meas_new])
+            self._large_seen = large0.reshape((*self.batch, 2 * self.k))
+            if self._large_varies:
+                rows = np.repeat(self._large_seen[None], pad + 1, axis=0)
+                self._large_seen = np.concatenate([rows, self._large_rows(parts, n)])
+        else:
+            self._abs0 += n
+            self._meas = np.concatenate([self._meas[-(pad + 1) :], meas_new])
+            if self._large_varies:
+                tail = self._large_seen[-(pad + 1) :]
+                self._large_seen = np.concatenate([tail, self._large_rows(parts, n)])
         gains = np.concatenate([gain_before[None], gains])
         gains.setflags(write=False)
         self._gains = gains
         self._gains_ul = gains[..., : self.k]  # views: info rows without per-step slicing
         self._gains_dl = gains[..., self.k :]
         self._snr = gains * self.consts.snr_per_gain_hz
-        # Observed gains: this cycle's (csi_delay=0) or the previous one's, plus noise (dB).
-        delay = self.scenario.csi_delay
-        seen_db = 10.0 * np.log10(np.maximum(gains[1 - delay : n + 1 - delay], 1e-300))
-        if self.scenario.csi_noise_std_db > 0:
-            seen_db = seen_db + self.scenario.csi_noise_std_db * normals[..., nn:]
+        # Observed gains of row r: the measurement of cycle r - csi_delay (self._meas row
+        # pad + r - delay), rounded to float32; row 0 is never observed.
+        delay = self.csi_delay
         chan = np.zeros(gains.shape, dtype=np.float32)
-        seen = np.subtract(seen_db, self.center_db, out=seen_db)
-        np.divide(seen, GAIN_SPAN_DB, out=seen)
-        np.maximum(seen, -1.0, out=seen)
-        np.minimum(seen, 1.0, out=chan[1:])  # clip to [-1, 1], rounded to float32
+        chan[1:] = self._meas[pad + 1 - delay : pad + n + 1 - delay]
         self._chan_obs = chan
+        self._csi_rows = self._csi_blocks(n) if self.n_csi_obs else None
         if self._full_obs:
             obs = np.empty((n + 1, *self._obs_template.shape), dtype=np.float32)
             obs[...] = self._obs_template
             obs[..., : 2 * self.k] = chan
+            if self._csi_rows is not None:
+                obs[..., self._csi_obs] = self._csi_rows
             self._obs_rows = obs
         self._row = 1
+
+    def _large_rows(self, parts: ch.TraceParts, n: int) -> np.ndarray:
+        return parts.large.reshape((n, *self.batch, 2 * self.k))
+
+    def _csi_blocks(self, n: int) -> np.ndarray:
+        """The CSI observation blocks of rows ``0..n``: the age of the shown CSI (K copies,
+        ``age / MAX_CSI_DELAY``) and the ``csi_history`` earlier measurements (UL | DL of
+        the cycle one older, then two older, ...)."""
+        k, pad, delay = self.k, self._csi_pad, self.csi_delay
+        out = np.zeros((n + 1, *self.batch, self.n_csi_obs), dtype=np.float32)
+        col = 0
+        if self.csi_age_feature:
+            rows = self._abs0 + np.arange(n + 1)
+            age = np.minimum(rows, delay) / MAX_CSI_DELAY  # cycles before 0 show cycle 0
+            out[..., :k] = age.reshape((n + 1,) + (1,) * len(self.batch) + (1,))
+            col = k
+        for j in range(1, self.csi_history + 1):
+            lo = pad - delay - j  # >= 0: pad = delay + history
+            out[1:, ..., col : col + 2 * k] = self._meas[lo + 1 : lo + n + 1]
+            col += 2 * k
+        return out
 
     def _observe(self, row: int) -> np.ndarray:
         if self._full_obs:
             return self._obs_rows[row].copy()
         obs = self._obs_template.copy()
         obs[..., : 2 * self.k] = self._chan_obs[row]
+        if self._csi_rows is not None:
+            obs[..., self._csi_obs] = self._csi_rows[row]
         if self._has_cost_obs:
-            obs[..., self.n_obs - self.cost.obs_features * self.k :] = self.cost.observe()
+            obs[..., self._cost_obs] = self.cost.observe()
         return obs
+
+    def csi_statistics(self) -> dict[str, Any]:
+        """What a causal scheduler may be granted as *known statistics* (``docs/csi.md``):
+        the large-scale gain (path loss and shadowing, linear, UL | DL, ``batch + (2K,)``)
+        of the cycle whose CSI the current observation shows, and static settings. Never a
+        realized small-scale gain."""
+        p = self.params
+        large = self._large_seen
+        if self._large_varies:
+            large = large[self._csi_pad + self._row - self.csi_delay]
+        return {
+            "large_scale_gain": large.copy(),
+            "fading": p.fading,
+            "fading_coefficient": p.cycle_fading_coefficient.copy(),
+            "rician_k": p.rician_k,
+            "duplex": p.duplex,
+            "csi_delay": self.csi_delay,
+            "csi_noise_std_db": self.csi_noise_std_db,
+            "csi_estimation_nmse": self.csi_nmse,
+        }
 
     @property
     def current_gains(self) -> np.ndarray:
@@ -734,7 +875,7 @@ class _Core:
             if type(action) is ndarray and action.dtype in float_dtypes:
                 a = action
             else:
-                a = np_array(action, dtype=float64)
+                a = np_array(as_action_array(action), dtype=float64)
             if a.shape != shape:
                 raise ValueError(f"action must have shape {shape}, got {a.shape}")
             vals = a.tolist()
@@ -881,7 +1022,8 @@ class MultiLoopEnv(gym.Env[np.ndarray, np.ndarray]):
 
     ## Observation Space
 
-    ``Box(-1, 1, (9K,) or (10K,), float32)``, feature-major blocks of K loops:
+    ``Box(-1, 1, (9K + C,) or (10K + C,), float32)``, feature-major blocks of K loops
+    (``C`` = 0 unless CSI features are on, below):
 
     | Index          | Observation (per loop k)                                   | Min | Max |
     |----------------|------------------------------------------------------------|-----|-----|
@@ -895,11 +1037,22 @@ class MultiLoopEnv(gym.Env[np.ndarray, np.ndarray]):
     | 7K .. 8K-1     | ``log10(cpu_hz / 1 GHz) / 3`` (pool / K when shared)        | -1  | 1   |
     | 8K .. 9K-1     | ``log10(lqr_scale) / 3``                                    | -1  | 1   |
     | 9K .. 10K-1    | dynamic mode: ``2 log(N / N(v)) / log(1 + penalty) - 1``    | -1  | 1   |
+    | next K         | CSI features on: age of the shown CSI, ``age / 16``         | 0   | 1   |
+    | next 2K W      | ``csi_history=W``: UL, DL gains of the cycle 1, ..., W older | -1  | 1   |
 
     All clipped to [-1, 1]. ``c0`` (``env.unwrapped.gain_center_db``) is the scenario's mean
     nominal path gain in dB, fixed when the env is built. The gains are those of the cycle
-    the next action applies to (``csi_delay=1``: the previous cycle's; ``csi_noise_std_db``
-    adds Gaussian noise in dB). True gains: ``env.unwrapped.current_gain_ul`` / ``_dl``.
+    the next action applies to, or with ``csi_delay=d`` (0..16) those of ``d`` cycles
+    before (at an episode's start the first cycle's, and the age says so: ``min(d, t +
+    1)`` before action ``t``). CSI errors change only what is seen, never the channel (a
+    random stream of their own): ``csi_estimation_nmse=e`` shows the power of an MMSE
+    estimate of the diffuse fading with normalized error ``e``; ``csi_noise_std_db`` adds
+    Gaussian noise in dB. The CSI features (the age block, then the history) appear when
+    ``csi_age_feature=True``, or by default (``None``) when any of ``csi_delay``,
+    ``csi_history``, ``csi_noise_std_db``, ``csi_estimation_nmse`` is set: the default
+    observation is unchanged. ``env.unwrapped.csi_statistics()`` gives what causal schemes
+    may be granted as known statistics (``docs/csi.md``). True gains:
+    ``env.unwrapped.current_gain_ul`` / ``_dl``.
 
     ## Rewards
 
@@ -909,6 +1062,12 @@ class MultiLoopEnv(gym.Env[np.ndarray, np.ndarray]):
     ``P_k`` and has ``info["stable"] = False``. ``cost_mode="dynamic"``: the entropy-power
     recursion of the note's section 4, from ``N_0 = N(v)``, its state capped at
     ``(1 + unstable_penalty) N(v)`` (flag ``info["entropy_capped"]``).
+
+    Units: the reward is minus the *mean* excess per loop of one cycle. Reports
+    (``evaluate.py compare``, column ``summed_excess_cost``) and TensorBoard's
+    ``eval/summed_excess_cost`` show the *summed* excess ``sum_k excess_k`` (``-K`` times
+    the reward); ``*/env_reward_per_cycle`` is the reward itself and SB3's
+    ``rollout/ep_rew_mean`` an episode's sum of it (``horizon`` times the per-cycle value).
 
     ## Starting State
 
@@ -1040,6 +1199,12 @@ class MultiLoopEnv(gym.Env[np.ndarray, np.ndarray]):
     def cycle(self) -> int:
         """Cycles completed in this episode."""
         return self._core.t
+
+    def csi_statistics(self) -> dict[str, Any]:
+        """Known CSI statistics for causal schedulers (``docs/csi.md``): the large-scale
+        gain of the cycle whose CSI the observation shows (UL | DL, ``(2K,)``), the fading
+        model and per-cycle coefficient, and the CSI settings; never a small-scale gain."""
+        return self._core.csi_statistics()
 
     def action_to_allocation(self, action: np.ndarray) -> dict[str, np.ndarray]:
         """:func:`sc3env.action.action_to_allocation` with this env's configuration."""

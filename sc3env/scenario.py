@@ -17,7 +17,9 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import sys
 import tomllib
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,13 +28,16 @@ from typing import Any
 import numpy as np
 
 from sc3env.config import LoopConfig
+from sc3env.control import Plant
 
 __all__ = [
     "COST_MODES",
     "LOOP_FIELDS",
     "PRESETS",
     "Scenario",
+    "ScenarioWarning",
     "default_loops",
+    "load_plant",
     "register_cost_mode",
 ]
 
@@ -161,9 +166,15 @@ class Scenario:
     unstable_penalty: float = 100.0
     """Excess cost of an unstable loop-cycle in units of the loop's ``lqr_scale``."""
     csi_delay: int = 0
-    """0: the observation shows this cycle's gains; 1: the previous cycle's."""
+    """Age (cycles, 0..16) of the CSI the observation shows: 0 this cycle's gains."""
     csi_noise_std_db: float = 0.0
     """Standard deviation (dB) of Gaussian noise on the observed gains."""
+    csi_estimation_nmse: float = 0.0
+    """Normalized MSE in [0, 1) of an MMSE estimate of the diffuse fading (``docs/csi.md``)."""
+    csi_history: int = 0
+    """Observed gains of this many earlier cycles (0..16) appended to the observation."""
+    csi_age_feature: bool | None = None
+    """Append the CSI age block; ``None``: when any CSI setting above is not the default."""
     time_control: str = "closed_form"
     """``"closed_form"`` (Theorem 1 times) or ``"action"`` (the action carries time shares)."""
     name: str = "custom"
@@ -201,8 +212,14 @@ class Scenario:
         _integer("horizon", self.horizon, 1, 100_000_000)
         _choice("cost_mode", self.cost_mode, tuple(COST_MODES))
         _number("unstable_penalty", self.unstable_penalty, 0.0, 1e12, lo_open=True)
-        _integer("csi_delay", self.csi_delay, 0, 1)
+        _integer("csi_delay", self.csi_delay, 0, 16)
         _number("csi_noise_std_db", self.csi_noise_std_db, 0.0, 30.0)
+        _number("csi_estimation_nmse", self.csi_estimation_nmse, 0.0, 0.999)
+        _integer("csi_history", self.csi_history, 0, 16)
+        if self.csi_age_feature is not None and not isinstance(self.csi_age_feature, bool):
+            raise ValueError(
+                f"csi_age_feature must be None, True or False, got {self.csi_age_feature!r}"
+            )
         _choice("time_control", self.time_control, TIME_CONTROLS)
         if not isinstance(self.name, str):
             raise ValueError(f"name must be a string, got {self.name!r}")
@@ -306,20 +323,22 @@ class Scenario:
         )
 
     @classmethod
-    def from_name(cls, name: str, **overrides: Any) -> Scenario:
+    def from_name(cls, name: str, /, **overrides: Any) -> Scenario:
         """A preset of :data:`PRESETS` by name, with overrides (see :meth:`replace`)."""
         if name not in PRESETS:
             raise ValueError(f"scenario must be one of {sorted(PRESETS)} or a file, got {name!r}")
         return PRESETS[name]().replace(**overrides)
 
     @classmethod
-    def from_file(cls, path: str | Path, **overrides: Any) -> Scenario:
+    def from_file(cls, path: str | Path, /, **overrides: Any) -> Scenario:
         """Load a ``.toml`` or ``.yaml``/``.yml`` file, then apply ``overrides``.
 
         The file is a mapping of :meth:`replace` keys, plus optional ``preset`` (the preset
         to start from; otherwise ``default``'s cell with the file's ``loops``) and ``loops``
         (a list of tables of :class:`LoopConfig` fields, missing ones taking the paper's
-        values). Example (TOML)::
+        values, with a :class:`ScenarioWarning` when ``n_state``/``log2_det_a`` are among
+        them; ``plant`` gives a loop's matrices, inline or as a ``.npz``/``.json``/``.toml``
+        file relative to the scenario file: see ``docs/scenarios.md``). Example (TOML)::
 
             preset = "default"
             n_loops = 8
@@ -327,28 +346,21 @@ class Scenario:
             rho = [0.005, 0.002, 0.02, 0.01, 0.005, 0.002, 0.02, 0.01]
         """
         path = Path(path)
-        suffix = path.suffix.lower()
-        if suffix == ".toml":
-            with path.open("rb") as fh:
-                data = tomllib.load(fh)
-        elif suffix in (".yaml", ".yml"):
-            import yaml
-
-            with path.open() as fh:
-                data = yaml.safe_load(fh) or {}
-        else:
-            raise ValueError(f"scenario file must end in .toml, .yaml or .yml, got {path}")
-        if not isinstance(data, Mapping):
-            raise ValueError(f"scenario file {path} must hold a mapping, got {type(data)}")
-        data = dict(data)
+        data = _read_mapping(path)
         preset = data.pop("preset", "default")
         data.setdefault("name", path.stem)
-        if "loops" in data and "n_loops" in data:
-            raise ValueError("scenario file: give either loops or n_loops, not both")
-        return cls.from_name(preset).replace(**data).replace(**overrides)
+        try:
+            if "loops" in data and "n_loops" in data:
+                raise ValueError("give either loops or n_loops, not both")
+            if "loops" in data:
+                data["loops"] = _as_loops(data["loops"], path.parent, f"scenario file {path}: ")
+            base = cls.from_name(preset).replace(**data)
+        except ValueError as err:  # name the file: the message names the loop and field
+            raise ValueError(f"scenario file {path}: {err}") from err
+        return base.replace(**overrides)
 
     @classmethod
-    def load(cls, spec: str | Path | Scenario, **overrides: Any) -> Scenario:
+    def load(cls, spec: str | Path | Scenario, /, **overrides: Any) -> Scenario:
         """A :class:`Scenario` from a preset name, a file path or a Scenario, with overrides."""
         if isinstance(spec, Scenario):
             return spec.replace(**overrides)
@@ -367,7 +379,140 @@ class Scenario:
         return out
 
 
-def _as_loops(value: Any) -> tuple[LoopConfig, ...]:
+class ScenarioWarning(UserWarning):
+    """A scenario that is valid but probably not what was meant (e.g. a loop taking the
+    paper's plant numbers because its table left them out)."""
+
+
+PLANT_KEYS = {"a": "A", "b": "B", "q": "Q", "r": "R", "sigma_v": "Sigma_v"}
+"""Keys of a plant table or file (either spelling): ``x' = A x + B u + v``, weights Q, R,
+noise covariance ``Sigma_v``."""
+
+_CONTROL_FIELDS = ("n_state", "log2_det_a", "lqr_scale", "lqr_floor")
+
+
+@functools.cache
+def _yaml_loader() -> Any:
+    """PyYAML's SafeLoader, but reading ``2e5`` and ``1e-3`` as floats (YAML 1.2 does;
+    PyYAML's YAML 1.1 resolver wants a dot, ``2.0e+5``, and makes them strings)."""
+    import re
+
+    import yaml
+
+    class Loader(yaml.SafeLoader):
+        pass
+
+    Loader.add_implicit_resolver(
+        "tag:yaml.org,2002:float",
+        re.compile(r"^[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"),
+        list("-+0123456789"),
+    )
+    return Loader
+
+
+def _read_mapping(path: Path, what: str = "scenario file") -> dict[str, Any]:
+    """A TOML/YAML (plant files: also JSON) file's top-level mapping; ValueError naming the
+    file otherwise."""
+    suffix = path.suffix.lower()
+    if suffix not in (".toml", ".yaml", ".yml") + ((".json",) if what == "plant file" else ()):
+        raise ValueError(f"{what} must end in .toml, .yaml or .yml, got {path}")
+    try:
+        if suffix == ".toml":
+            with path.open("rb") as fh:
+                data = tomllib.load(fh)
+        elif suffix == ".json":
+            import json
+
+            data = json.loads(path.read_text())
+        else:
+            import yaml
+
+            with path.open() as fh:
+                data = yaml.load(fh, Loader=_yaml_loader()) or {}  # a SafeLoader
+    except FileNotFoundError:
+        raise ValueError(f"{what} {path} does not exist") from None
+    except OSError as err:
+        raise ValueError(f"{what} {path}: cannot read it ({err})") from err
+    except Exception as err:  # TOML/YAML/JSON syntax: one line naming the file
+        msg = " ".join(str(err).split())
+        raise ValueError(f"{what} {path}: not valid {suffix[1:].upper()}: {msg}") from err
+    if not isinstance(data, Mapping):
+        raise ValueError(f"{what} {path} must hold a mapping, got {type(data).__name__}")
+    return dict(data)
+
+
+def load_plant(spec: Any, base_dir: Path | None = None) -> Plant:
+    """A :class:`~sc3env.control.Plant` from a table of matrices (keys :data:`PLANT_KEYS`)
+    or the path of a ``.npz`` (no pickles), ``.json`` or ``.toml`` file holding them
+    (relative paths are taken from ``base_dir``, the scenario file's folder)."""
+    source = ""
+    if isinstance(spec, str | Path):
+        path = Path(spec)
+        if not path.is_absolute() and base_dir is not None:
+            path = base_dir / path
+        source = f" in {path}"
+        if path.suffix.lower() == ".npz":
+            try:
+                with np.load(path, allow_pickle=False) as npz:
+                    spec = {k: npz[k] for k in npz.files}
+            except (OSError, ValueError) as err:
+                raise ValueError(f"plant file {path}: cannot read it ({err})") from err
+        else:
+            spec = _read_mapping(path, "plant file")
+    if not isinstance(spec, Mapping):
+        raise ValueError(f"plant must be a table of matrices or a file path, got {spec!r}")
+    mats: dict[str, Any] = {}
+    for key, value in spec.items():
+        low = str(key).lower()
+        if low not in PLANT_KEYS:
+            raise ValueError(f"plant{source}: unknown key {key!r}; expected {list(PLANT_KEYS)}")
+        mats[low] = np.asarray(value, dtype=float)
+    missing = [PLANT_KEYS[k] for k in PLANT_KEYS if k not in mats]
+    if missing:
+        raise ValueError(f"plant{source}: missing matrices {missing}")
+    try:
+        return Plant(**mats)
+    except ValueError as err:
+        raise ValueError(f"plant{source}: {err}") from err
+
+
+def _caller_level() -> int:
+    """``stacklevel`` that points a warning at the first caller outside sc3env."""
+    here = str(Path(__file__).parent)
+    frame, level = sys._getframe(1), 1
+    while frame is not None and frame.f_code.co_filename.startswith(here):
+        frame, level = frame.f_back, level + 1
+    return level
+
+
+def _loop_from_table(
+    item: Mapping[str, Any], index: int, base_dir: Path | None, source: str
+) -> LoopConfig:
+    fields = dict(item)
+    if "plant" in fields:
+        plant = load_plant(fields.pop("plant"), base_dir)
+        loop = LoopConfig.paper(**fields).with_plant(plant)
+        for name in _CONTROL_FIELDS:  # numbers the table gives must agree with its plant
+            if name in fields and not math.isclose(
+                float(fields[name]), float(getattr(loop, name)), rel_tol=1e-9, abs_tol=1e-12
+            ):
+                raise ValueError(
+                    f"{name}={fields[name]!r} disagrees with the plant "
+                    f"({getattr(loop, name)!r}); leave it out"
+                )
+        return loop
+    missing = [name for name in ("n_state", "log2_det_a") if name not in fields]
+    if missing:
+        warnings.warn(
+            f"{source}loops[{index}] gives no {' or '.join(missing)}: it takes the paper's "
+            f"n_state=100, log2_det_a=50 (give them, or a plant)",
+            ScenarioWarning,
+            stacklevel=_caller_level(),
+        )
+    return LoopConfig.paper(**fields)
+
+
+def _as_loops(value: Any, base_dir: Path | None = None, source: str = "") -> tuple[LoopConfig, ...]:
     if isinstance(value, LoopConfig | Mapping):
         value = [value]
     if not isinstance(value, Sequence) or isinstance(value, str) or not value:
@@ -375,13 +520,16 @@ def _as_loops(value: Any) -> tuple[LoopConfig, ...]:
             f"loops must be a non-empty sequence of LoopConfig or dicts, got {value!r}"
         )
     out = []
-    for item in value:
+    for i, item in enumerate(value):
         if isinstance(item, LoopConfig):
             out.append(item)
         elif isinstance(item, Mapping):
-            out.append(LoopConfig.paper(**dict(item)))
+            try:
+                out.append(_loop_from_table(item, i, base_dir, source))
+            except ValueError as err:
+                raise ValueError(f"loops[{i}]: {err}") from err
         else:
-            raise ValueError(f"loops entries must be LoopConfig or dicts, got {item!r}")
+            raise ValueError(f"loops[{i}] must be a LoopConfig or a table, got {item!r}")
     return tuple(out)
 
 
@@ -403,10 +551,13 @@ def _broadcast_loops(
             values = [value] * k
         for i, v in enumerate(values):
             per_loop[i][field] = v
-    try:
-        return tuple(lp.replace(**ch) for lp, ch in zip(loops, per_loop, strict=True))
-    except ValueError as err:  # LoopConfig names the field; say it is a per-loop one
-        raise ValueError(f"per-loop field: {err}") from err
+    out = []
+    for i, (lp, ch) in enumerate(zip(loops, per_loop, strict=True)):
+        try:
+            out.append(lp.replace(**ch))
+        except ValueError as err:  # LoopConfig names the field; say which loop
+            raise ValueError(f"per-loop field, loops[{i}]: {err}") from err
+    return tuple(out)
 
 
 # -- presets -------------------------------------------------------------------------------
@@ -503,9 +654,32 @@ def _dense() -> Scenario:
     return dataclasses.replace(_default().resize(16), name="dense")
 
 
+def _vehicular() -> Scenario:
+    """Where planning matters (dynamic cost mode): the default's four loops on vehicles at
+    10 m/s in a slice halved to 100 kHz. The speed sets a 67 Hz Doppler, so the fading of
+    consecutive cycles is nearly independent (``|J0|`` of 0.08-0.38 over 5-20 ms cycles): deep
+    fades last a cycle or a few. At 25 kHz a loop the cell affords margins
+    ``D - log2|det A|`` of only a few bits, so each loop's entropy power shrinks by a factor
+    near 1 per cycle and recovers slowly: bits sent in a good cycle keep paying for many
+    cycles, which the myopic optimum ignores. The cap on the state sits at ``1e5 N(v)``
+    (``unstable_penalty``), far above where the schemes' states go, so the cost is the
+    recursion itself. Measured on 8 held-out seeds (``docs/sequential.md``): the
+    clairvoyant bound is 7.7% below the myopic optimum (paired, ±2.8%, on the 7 seeds where
+    it is certified tight), against 0.9% in ``default``."""
+    return dataclasses.replace(
+        _default(),
+        bandwidth_hz=100e3,
+        speed_m_per_s=10.0,
+        cost_mode="dynamic",
+        unstable_penalty=1e5,
+        name="vehicular",
+    )
+
+
 PRESETS: dict[str, Callable[[], Scenario]] = {
     "default": _default,
     "dense": _dense,
     "paper": _paper,
+    "vehicular": _vehicular,
 }
 """Preset factories by name."""

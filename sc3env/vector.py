@@ -116,6 +116,10 @@ class MultiLoopVectorEnv(VectorEnv):
         entropy = getattr(self._core.cost, "entropy", None)
         return None if entropy is None else entropy.copy()
 
+    def csi_statistics(self) -> dict[str, Any]:
+        """:meth:`sc3env.env.MultiLoopEnv.csi_statistics` batched: gains ``(N, 2K)``."""
+        return self._core.csi_statistics()
+
     def action_to_allocation(self, action: np.ndarray) -> dict[str, np.ndarray]:
         return _action_to_allocation(self._core, action)
 

@@ -31,7 +31,7 @@ NUMERIC = [
     c
     for c in COLUMNS
     if c not in ("policy", "kind", "scenario", "param", "value", "trace_sha", "config_sha256")
-    and c != "sc3env_version"
+    and c not in ("sc3env_version", "cost_mode", "scenario_name")
 ]
 
 
@@ -250,5 +250,5 @@ def test_agent_runs_beside_schemes(tmp_path):
         assert a["summed_excess_cost"] >= j["summed_excess_cost"] - 1e-9
     # An agent whose spaces do not fit the compared scenario is refused up front.
     small = _tiny_agent(tmp_path / "k2", {"scenario": "default", "n_loops": 2})
-    with pytest.raises(SystemExit, match="shapes"):
+    with pytest.raises(ValueError, match="shapes"):
         compare.run(small_args(tmp_path / "out2", agents=(small,)))

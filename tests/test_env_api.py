@@ -333,7 +333,7 @@ def test_observation_layout_and_csi_options() -> None:
     env_n = gym.make(ENV_ID, csi_noise_std_db=4.0)
     obs_n = env_n.reset(seed=2)[0]
     np.testing.assert_array_equal(env_n.unwrapped.current_gain_ul, u.current_gain_ul)
-    assert 0.5 < np.std((obs_n - obs)[: 2 * k] * 50.0) < 10.0
+    assert 0.5 < np.std((obs_n[: 2 * k] - obs[: 2 * k]) * 50.0) < 10.0
 
 
 def test_bad_actions() -> None:

@@ -8,7 +8,14 @@ import pytest
 
 import sc3env  # noqa: F401  (registers the env)
 from sc3env.config import LoopConfig
-from sc3env.scenario import COST_MODES, LOOP_FIELDS, PRESETS, Scenario, register_cost_mode
+from sc3env.scenario import (
+    COST_MODES,
+    LOOP_FIELDS,
+    PRESETS,
+    Scenario,
+    ScenarioWarning,
+    register_cost_mode,
+)
 
 
 def test_presets() -> None:
@@ -64,7 +71,7 @@ def test_effective_loops_take_the_cells_resources() -> None:
         ("horizon", True, "horizon"),
         ("cost_mode", "quadratic", "cost_mode must be one of"),
         ("unstable_penalty", 0.0, "unstable_penalty"),
-        ("csi_delay", 2, r"csi_delay must be an integer in \[0, 1\]"),
+        ("csi_delay", 17, r"csi_delay must be an integer in \[0, 16\]"),
         ("csi_noise_std_db", -1.0, "csi_noise_std_db"),
         ("time_control", "free", "time_control"),
         ("n_loops", 0, r"n_loops must be an integer in \[1, 1024\]"),
@@ -113,7 +120,8 @@ def test_n_loops_cycles_templates_deterministically() -> None:
 
 
 def test_loops_from_dicts_and_objects() -> None:
-    s = Scenario.from_name("paper", loops=[{"rho": 0.02}, LoopConfig.paper(n_state=10)])
+    with pytest.warns(ScenarioWarning, match=r"loops\[0\] gives no n_state or log2_det_a"):
+        s = Scenario.from_name("paper", loops=[{"rho": 0.02}, LoopConfig.paper(n_state=10)])
     assert s.n_loops == 2 and s.loops[0].rho == 0.02 and s.loops[1].n_state == 10
     with pytest.raises(ValueError, match="loops"):
         Scenario(loops=())
@@ -134,7 +142,8 @@ def test_toml_and_yaml_files(tmp_path) -> None:
         "preset: paper\nbandwidth_hz: 2.0e+6\nloops:\n  - {distance_ul_m: 500.0}\n"
         "  - {rho: 0.05, n_state: 20, log2_det_a: 10.0}\n"
     )
-    s = Scenario.load(yaml)
+    with pytest.warns(ScenarioWarning, match=r"cell\.yaml: loops\[0\]"):  # only loop 0
+        s = Scenario.load(yaml)
     assert s.n_loops == 2 and s.bandwidth_hz == 2e6 and s.loops[1].rho == 0.05
     bad = tmp_path / "bad.toml"
     bad.write_text('fading = "fast"\n')

@@ -47,6 +47,21 @@ def _run(out: Path, name: str, *extra: str) -> Path:
     return out / name
 
 
+def _fails(out: Path, name: str, *extra: str) -> str:
+    """Run train.main expecting a one-line error (exit 2); return the error text."""
+    import contextlib
+    import io
+
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        rc = train.main([*FAST, "--out", str(out), "--run-name", name, *extra])
+    lines = [line for line in err.getvalue().splitlines() if line.startswith("train.py: error:")]
+    assert rc == 2 and len(lines) == 1, err.getvalue()
+    assert "Traceback" not in err.getvalue()
+    assert not (out / name).exists()  # a failed run leaves no folder behind
+    return lines[0].removeprefix("train.py: error: ")
+
+
 def _params(folder: Path) -> dict[str, torch.Tensor]:
     return load_agent(folder).model.policy.state_dict()
 
@@ -69,7 +84,10 @@ def test_args_reach_env_and_hyperparameters() -> None:
 
 def test_short_run_saves_reloads_and_predicts_identically(out: Path) -> None:
     run = _run(out, "short", "--timesteps", "256", "--seed", "3", "--vec-env", "dummy")
-    for name in ("model.zip", "vecnormalize.pkl", "config.json", "evals.csv", "results.json"):
+    for name in (
+        "policy.safetensors", "agent.json", "manifest.json", "config.json", "evals.csv",
+        "results.json",
+    ):  # fmt: skip
         assert (run / name).exists(), name
     assert (run / "learning_curve.png").stat().st_size > 0
     config = json.loads((run / "config.json").read_text())
@@ -134,8 +152,8 @@ def test_resume_continues_the_timestep_count(out: Path) -> None:
 def test_structure_flag_reaches_config_agent_and_resume(out: Path) -> None:
     with pytest.raises(ValueError, match="--structure"):
         train.parse_args(["--structure", "bogus"])
-    with pytest.raises(ValueError, match="unknown structure_kwargs"):
-        _run(out, "typo", "--timesteps", "64", "--hyper", "structure_kwargs={floor: 2}")
+    typo = ("--timesteps", "64", "--hyper", "structure_kwargs={floor: 2}")
+    assert "unknown structure_kwargs" in _fails(out, "typo", *typo)
     from agents.callbacks import evaluate_policy_cost
     from agents.structured import RequirementMap
 
@@ -158,7 +176,8 @@ def test_structure_flag_reaches_config_agent_and_resume(out: Path) -> None:
     cost = evaluate_policy_cost(lambda env: agent, config["env_kwargs"], [9002], 20).cost
     assert cost == config["results"]["test"]["final_cost"]
     ckpt = run / "checkpoints" / "ckpt_0000000128"
-    with pytest.raises(ValueError, match="structure cannot change"):
-        _run(out, "bad", "--timesteps", "256", "--resume", str(ckpt), "--structure", "none")
+    assert "structure cannot change" in _fails(
+        out, "bad", "--timesteps", "256", "--resume", str(ckpt), "--structure", "none"
+    )
     resumed = _run(out, "res2", "--timesteps", "256", "--resume", str(ckpt), "--vec-env", "dummy")
     assert load_agent(resumed).structure is not None
