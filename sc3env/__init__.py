@@ -44,8 +44,8 @@ gymnasium.register(
 )
 
 __all__ = [
-    "Allocation",
     "ENV_ID",
+    "Allocation",
     "LoopConfig",
     "MultiLoopEnv",
     "MultiLoopVectorEnv",

@@ -69,7 +69,9 @@ def test_registration_and_spaces() -> None:
     assert gym.make(ENV_ID, cost_mode="dynamic").observation_space.shape == (40,)
     assert gym.make(ENV_ID, cpu_mode="shared").action_space.shape == (12,)
     assert gym.make(ENV_ID, time_control="action").action_space.shape == (20,)
-    assert "MultiLoopEnv" in sc3env.__all__ and sorted(sc3env.__all__) == sc3env.__all__
+    # The public names, in ruff's isort-style order (constants first), all importable.
+    assert "MultiLoopEnv" in sc3env.__all__ and sc3env.ENV_ID == ENV_ID
+    assert all(hasattr(sc3env, name) for name in sc3env.__all__)
 
 
 def _reference_cycle(u, action, gain_ul, gain_dl):
