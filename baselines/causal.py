@@ -35,7 +35,7 @@ from scipy import special
 
 from baselines.coupling import dp_couple
 from baselines.p3 import solve_p3
-from baselines.schemes import SCHEMES, CellState, JointOptimal, _cores
+from baselines.schemes import SCHEMES, CellState, JointOptimal, _cores, allocation_action
 from sc3env.channel import ChannelParams
 from sc3env.env import GAIN_SPAN_DB, MAX_CSI_DELAY
 from sc3env.link import rate_bps
@@ -467,21 +467,7 @@ class CausalScheme(JointOptimal):
         age = self._update(obs2, episode_start)
         alloc = self.allocate_causal(obs2, age)
         self.last_allocation = alloc
-        actions = []
-        row = 0
-        for core in _cores(self.env):
-            n = int(getattr(core, "num_envs", 1))
-            sl = slice(row, row + n)
-            kw = {k: v[sl] for k, v in alloc.items() if k == "cpu_hz"}
-            act = core.allocation_to_action(
-                alloc["bandwidth_ul_hz"][sl], alloc["bandwidth_dl_hz"][sl], **kw
-            )
-            actions.append(np.asarray(act, dtype=np.float32).reshape(n, -1))
-            row += n
-        action = np.concatenate(actions, axis=0)
-        if not batched and action.shape[0] == 1:
-            action = action[0]
-        return action, state
+        return allocation_action(self.env, alloc, batched), state
 
     def cell_state(self, obs: np.ndarray, gains: np.ndarray) -> CellState:
         """The cells as this scheme sees them: static configuration, ``gains`` ``(N, 2K)``

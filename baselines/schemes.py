@@ -47,6 +47,7 @@ __all__ = [
     "Scheme",
     "Static5G",
     "SumRate",
+    "allocation_action",
     "make_scheme",
 ]
 
@@ -176,21 +177,28 @@ class Scheme:
         cell_state = read_cell_state(self.env)
         alloc = self.allocate(cell_state)
         self.last_allocation = alloc
-        actions = []
-        row = 0
-        for core in cores:
-            n = np.atleast_2d(core.current_gain_ul).shape[0]
-            sl = slice(row, row + n)
-            kwargs = {k: v[sl] for k, v in alloc.items() if k in ("cpu_hz", "time_fractions")}
-            act = core.allocation_to_action(
-                alloc["bandwidth_ul_hz"][sl], alloc["bandwidth_dl_hz"][sl], **kwargs
-            )
-            actions.append(np.asarray(act, dtype=np.float32).reshape(n, -1))
-            row += n
-        action = np.concatenate(actions, axis=0)
-        if not batched and action.shape[0] == 1:
-            action = action[0]
-        return action, state
+        return allocation_action(self.env, alloc, batched), state
+
+
+def allocation_action(env: Any, alloc: dict[str, np.ndarray], batched: bool) -> np.ndarray:
+    """The action that makes the env(s) realize ``alloc`` (per-loop arrays ``(N, K)`` over
+    the cells of every core, in order), through each core's inverse action map; one row
+    without the batch axis when ``batched`` is False and there is a single cell."""
+    actions = []
+    row = 0
+    for core in _cores(env):
+        n = int(getattr(core, "num_envs", 1))
+        sl = slice(row, row + n)
+        kwargs = {k: v[sl] for k, v in alloc.items() if k in ("cpu_hz", "time_fractions")}
+        act = core.allocation_to_action(
+            alloc["bandwidth_ul_hz"][sl], alloc["bandwidth_dl_hz"][sl], **kwargs
+        )
+        actions.append(np.asarray(act, dtype=np.float32).reshape(n, -1))
+        row += n
+    action = np.concatenate(actions, axis=0)
+    if not batched and action.shape[0] == 1:
+        action = action[0]
+    return action
 
 
 def _equal_share(state: CellState) -> tuple[np.ndarray, np.ndarray]:
