@@ -116,8 +116,10 @@ def _start_compare(out: Path, n_seeds: int = 30) -> tuple[subprocess.Popen, list
         "--schemes",
         "JointOptimal",
         "EqualShare",
+        # Runs long enough (200 cycles, ~60 runs) that the signal, sent once 2 have
+        # finished, always lands while most are still to come, even on a loaded machine.
         "--steps",
-        "40",
+        "200",
         "--workers",
         "2",
         "--no-plots",
