@@ -133,6 +133,9 @@ def _start_compare(out: Path, n_seeds: int = 30) -> tuple[subprocess.Popen, list
         stderr=subprocess.PIPE,
         stdout=subprocess.PIPE,
         start_new_session=True,  # its own process group: the test's Ctrl-C goes to it only
+        # A terminal's foreground job: SIGINT not ignored, even when this test runs from a
+        # background job of a non-interactive shell (which would hand the ignore down).
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     log: list[str] = []
 
