@@ -64,7 +64,7 @@ from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv
 
 import sc3env  # noqa: F401  (registers the env id)
-from agents.structured import Plan, RequirementMap
+from agents.structured import Plan, RequirementMap, static_map_kwargs
 from baselines.p3 import solve_p3
 from sc3env.action import KAPPA_SHARE, allocation_to_action
 from sc3env.multiagent import SUMMARY_FEATURES, cell_summary, n_loop_features, split_observation
@@ -144,21 +144,7 @@ class SharedMap:
 
     @classmethod
     def from_env(cls, env: gym.Env, served_rule: str = "drop") -> SharedMap:
-        u = env.unwrapped
-        sc = u.scenario
-        if sc.cpu_shared or sc.time_control != "closed_form":
-            raise ValueError(
-                "the shared policy supports per-loop CPUs and time_control='closed_form' only "
-                f"(got cpu_shared={sc.cpu_shared}, time_control={sc.time_control!r})"
-            )
-        return cls(
-            u.loops,
-            bandwidth_hz=float(sc.bandwidth_hz),
-            center_db=float(u.gain_center_db),
-            unstable_penalty=float(sc.unstable_penalty),
-            n_obs=int(u.observation_space.shape[-1]),
-            served_rule=served_rule,
-        )
+        return cls(**static_map_kwargs(env, "the shared policy"), served_rule=served_rule)
 
     def cost_and_marginal(
         self, c_ul_hz: np.ndarray, c_dl_hz: np.ndarray, total_hz: np.ndarray

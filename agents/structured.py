@@ -104,6 +104,25 @@ class Plan:
     """``(N,)``: the bandwidth left after the floors, split by the policy."""
 
 
+def static_map_kwargs(env: gym.Env, what: str) -> dict[str, Any]:
+    """The static configuration a requirement-aware map reads from ``env`` (``loops`` and
+    the cell's numbers); ``ValueError`` naming ``what`` for a setup it cannot handle."""
+    u = env.unwrapped
+    sc = u.scenario
+    if sc.cpu_shared or sc.time_control != "closed_form":
+        raise ValueError(
+            f"{what} supports per-loop CPUs and time_control='closed_form' only "
+            f"(got cpu_shared={sc.cpu_shared}, time_control={sc.time_control!r})"
+        )
+    return {
+        "loops": u.loops,
+        "bandwidth_hz": float(sc.bandwidth_hz),
+        "center_db": float(u.gain_center_db),
+        "unstable_penalty": float(sc.unstable_penalty),
+        "n_obs": int(u.observation_space.shape[-1]),
+    }
+
+
 class RequirementMap:
     """Policy action + observation -> env action, with requirement floors (module docstring).
 
@@ -178,21 +197,7 @@ class RequirementMap:
     @classmethod
     def from_env(cls, env: gym.Env, **options: Any) -> RequirementMap:
         """The map for ``env``'s scenario (static configuration only)."""
-        u = env.unwrapped
-        sc = u.scenario
-        if sc.cpu_shared or sc.time_control != "closed_form":
-            raise ValueError(
-                "structure 'requirement' supports per-loop CPUs and time_control='closed_form' "
-                f"only (got cpu_shared={sc.cpu_shared}, time_control={sc.time_control!r})"
-            )
-        return cls(
-            u.loops,
-            bandwidth_hz=float(sc.bandwidth_hz),
-            center_db=float(u.gain_center_db),
-            unstable_penalty=float(sc.unstable_penalty),
-            n_obs=int(u.observation_space.shape[-1]),
-            **options,
-        )
+        return cls(**static_map_kwargs(env, "structure 'requirement'"), **options)
 
     @property
     def n_features(self) -> int:
