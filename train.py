@@ -42,6 +42,12 @@ to beat its penalty, computed from the observed gains, and the policy splits the
 recorded in ``config.json`` and restored by :func:`agents.load_agent`. It needs per-loop CPUs
 and closed-form times: other setups stop before any scoring, saying to use ``none``.
 
+``--tune-seeds 0 1 2`` and/or ``--tune-grid KEY=v1,v2 ...`` run one such run per seed and
+grid point as Ray Tune trials (``ray.tune.Tuner``, a grid search; ``--ray-address HOST:PORT``
+of a cluster; none: a local Ray), in ``OUT/<run_name>/trials/`` (Tune's own experiment in
+``OUT/<run_name>/ray_tune/``), and report the best trial by its held-out gap to
+``JointOptimal`` (``tune.json``, ``tune.md``): :mod:`evaluation.tune`, ``docs/ray.md``.
+
 Errors in the arguments or the configuration print one line naming the flag, file or field
 and exit with status 2 (no run folder is left); ``--debug`` shows the traceback. Ctrl-C or
 SIGTERM: training stops after the current step, a checkpoint and the run's model are saved
@@ -142,6 +148,17 @@ class Args:
     """0: quiet; 1: one line per evaluation"""
     debug: bool = False
     """show the traceback of a configuration or argument error (default: one line, exit 2)"""
+    tune_seeds: tuple[int, ...] = ()
+    """run one trial per seed (and grid point) as Ray Tune trials (``evaluation/tune.py``,
+    ``docs/ray.md``): ``OUT/<run_name>/trials/<trial>/`` plus ``tune.json``/``tune.md``,
+    the best trial by its held-out gap to JointOptimal"""
+    tune_grid: tuple[str, ...] = ()
+    """hyperparameter grid of the trials, ``KEY=v1,v2`` each (``--tune-grid
+    learning_rate=1e-4,3e-4 gamma=0,0.5``): one trial per grid point and seed"""
+    tune_cpus: int = 1
+    """CPUs Ray reserves for each trial"""
+    ray_address: str = ""
+    """Ray head node ``HOST:PORT`` that runs the trials (empty: a local Ray of this machine)"""
 
 
 # -- argparse from the dataclass -----------------------------------------------------------
@@ -285,6 +302,8 @@ def validate(args: Args) -> None:
 
     if args.structure and args.structure not in STRUCTURES:
         raise ValueError(f"--structure must be one of {STRUCTURES}, got {args.structure!r}")
+    if not (args.tune_seeds or args.tune_grid) and (args.ray_address or args.tune_cpus != 1):
+        raise ValueError("--ray-address and --tune-cpus apply to --tune-seeds/--tune-grid only")
 
 
 # -- the run -------------------------------------------------------------------------------
@@ -436,6 +455,10 @@ def main(argv: list[str] | None = None) -> int:
     debug = "--debug" in argv
     try:
         args = parse_args(argv)
+        if args.tune_seeds or args.tune_grid:  # trials on Ray: evaluation/tune.py
+            from evaluation.tune import run_tune
+
+            return run_tune(args, argv, explicit_flags(argv), parse_args)
         return run(args, argv)
     except KeyboardInterrupt:
         if debug:

@@ -41,6 +41,7 @@ from agents.factory import (
     save_agent,
     save_agent_atomic,
 )
+from sc3env.rollout import run_episode
 
 __all__ = [
     "EVAL_FIELDS",
@@ -87,8 +88,6 @@ def evaluate_policy_cost(
     n_steps: int | None,
 ) -> CostSummary:
     """Run ``make_policy`` deterministically on each seed (:func:`run_episode`)."""
-    from evaluation.rollout import run_episode
-
     results = [run_episode(make_policy, env_kwargs, int(s), n_steps=n_steps) for s in seeds]
     per_seed = tuple(r.summed_excess_cost for r in results)
     return CostSummary(
@@ -112,7 +111,6 @@ def _source_digest(root: Path) -> str:
     rollout): an edit to any of them invalidates the cache."""
     h = hashlib.sha256()
     files = [*sorted((root / "sc3env").rglob("*.py")), *sorted((root / "baselines").rglob("*.py"))]
-    files.append(root / "evaluation" / "rollout.py")
     for path in files:
         if path.exists():
             h.update(str(path.relative_to(root)).encode())

@@ -42,13 +42,13 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.utils import LinearSchedule
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecNormalize
 
-import sc3env  # noqa: F401  (registers the env ids)
 from agents.structured import (
     RequirementMap,
     RequirementVecEnv,
     resolve_structure_kwargs,
     structure_map,
 )
+from sc3env import ENV_ID  # importing sc3env also registers the env id
 
 __all__ = [
     "AGENT_FORMAT",
@@ -80,7 +80,6 @@ __all__ = [
     "write_manifest",
 ]
 
-ENV_ID = "sc3env/MultiLoop-v0"
 ALGOS: dict[str, type[BaseAlgorithm]] = {"ppo": PPO, "sac": SAC, "td3": TD3, "a2c": A2C}
 HYPERPARAMS_PATH = Path(__file__).with_name("hyperparams.yaml")
 _UMASK = os.umask(0)

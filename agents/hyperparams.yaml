@@ -53,6 +53,20 @@ sc3env/MultiLoop-v0:
       structure: none
       gamma: 0.5
       learning_rate: lin_3.0e-4
+    vehicular:dynamic:
+      # Planning matters here (docs/sequential.md): at 100 kHz each loop's state contracts
+      # by only 0.83-0.97 per cycle, so bits pay for tens of cycles: gamma 0.9. The
+      # requirement floors (the stationary penalty point at unstable_penalty 1e5: about the
+      # stability edge) keep a loop from being starved into a runaway state, which the
+      # unstructured default-dynamic agent suffers on this preset
+      # (agents/trained/ppo_vehicular_dynamic/README.md).
+      structure: requirement
+      gamma: 0.9
+      gae_lambda: 0.9
+    # Delayed CSI (default, csi_delay=1; agents/trained/ppo_default_delay1/README.md): the
+    # env kwargs cannot key a section, so that agent's overrides are on its command line:
+    # --env csi_delay=1 --env csi_history=16 --hyper "structure_kwargs={floor_gain: quantile}"
+    # (floors at a per-loop quantile of the conditional law of this cycle's gain).
   sac:
     default:
       n_envs: 8

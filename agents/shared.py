@@ -66,6 +66,7 @@ from stable_baselines3.common.vec_env import VecEnv
 import sc3env  # noqa: F401  (registers the env id)
 from agents.structured import Plan, RequirementMap, static_map_kwargs
 from baselines.p3 import solve_p3
+from sc3env import ENV_ID
 from sc3env.action import KAPPA_SHARE, allocation_to_action
 from sc3env.multiagent import SUMMARY_FEATURES, cell_summary, n_loop_features, split_observation
 
@@ -80,7 +81,6 @@ __all__ = [
     "train_shared",
 ]
 
-ENV_ID = "sc3env/MultiLoop-v0"
 FORMAT = "sc3env-shared-policy-v1"
 EXTRA_FEATURES = (
     "log(K requirement / B) / 3",

@@ -48,6 +48,28 @@ mode (the requirement uses the stationary bound's penalty point; in the dynamic 
 a heuristic floor). The map is built for one cell's static scenario (its bandwidth, which the
 observation does not carry, and loop configurations): ``TrainedAgent.for_env`` rebuilds it for
 the env an agent is deployed in.
+
+**Quantile floors** (opt-in, ``floor_gain="quantile"``; the default ``"observed"`` is the
+map above, unchanged). Under delayed CSI the observed gain is stale, so a floor sized on it
+is too small when the channel fades and too large when the shown cycle was a fade that has
+since passed. With ``"quantile"`` each link's floor gain is a low quantile of the causal
+schemes' conditional law of this cycle's gain given the observation (``docs/csi.md``,
+:class:`baselines.causal.ConditionalLaw`; Rayleigh, MMSE error ``e``, lag ``d`` = the
+observation's CSI age): ``g = L p``, ``p ~ (s/2) ncx2(2, 2 m/s)``, ``m = a^(2d) y / L``,
+``s = 1 - a^(2d) (1 - e)``. The fading coefficient ``a`` is the scenario's (speed, carrier,
+cycle: static configuration). The large-scale gain ``L`` is estimated from the observation
+alone (the map stays stateless): the mean observed power over the shown CSI and the
+``csi_history`` window, over ``1 - e``, with the nominal path gain of the configured
+distances as a prior of weight 2. dB noise is ignored by the law (an approximation).
+The policy picks each loop's quantile with its otherwise unused ``a_ul`` half:
+``q_k = q_lo (q_hi/q_lo)^((a_ul,k + 1)/2)`` (``quantile_range = (q_lo, q_hi)``); the floor
+is the loop's requirement at its UL and DL quantile gains (and the loop's UL/DL split is the
+(P3) optimum at those gains, so the floor is exactly the requirement there). Floors that do
+not fit are served by the ``"fit"`` rule (:meth:`RequirementMap.served_set`; ``served_rule``
+is not used). Features: those above at the middle quantile ``sqrt(q_lo q_hi)`` (the policy's
+zero action) plus the requirement shares at the predicted mean gain ``L (m + s)`` (``3K +
+1``). Never reads ``current_gain_*`` or the shadowing state: only the observation and the
+static configuration. Needs ``ul_residual = 0``.
 """
 
 from __future__ import annotations
@@ -59,13 +81,15 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from scipy import special
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 
-from baselines.joint import bandwidth_for_task_bits, penalty_task_bits
 from baselines.p3 import solve_p3
+from baselines.requirement import bandwidth_for_task_bits, penalty_task_bits
+from baselines.served_sets import all_subsets, greedy_served
 from sc3env.action import KAPPA_SHARE, KAPPA_UL, allocation_to_action
 from sc3env.control import excess_cost
-from sc3env.env import GAIN_SPAN_DB
+from sc3env.env import GAIN_SPAN_DB, MAX_CSI_DELAY
 from sc3env.link import rate_bps
 
 __all__ = [
@@ -87,6 +111,10 @@ ENUMERATE_MAX_K = 12
 """Up to this many loops the served set of an infeasible cycle is chosen exhaustively."""
 COST_ENUMERATE_MAX_K = 8
 """Up to this many loops ``served_rule="cost"`` compares every set of floors (2^K)."""
+FLOOR_GAINS = ("observed", "quantile")
+"""``structure_kwargs.floor_gain``: which gain sizes the floors (module docstring)."""
+_PRIOR_WEIGHT = 2.0
+"""Pseudo-observations of the nominal path gain in the quantile map's estimate of ``L``."""
 
 
 @dataclass(frozen=True)
@@ -102,6 +130,36 @@ class Plan:
     floor_hz: np.ndarray
     slack_hz: np.ndarray
     """``(N,)``: the bandwidth left after the floors, split by the policy."""
+    law: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+    """``floor_gain="quantile"``: ``(L, m, s)`` ``(N, 2K)`` of each link's conditional law."""
+    mean_requirement_hz: np.ndarray | None = None
+    """``floor_gain="quantile"``: the requirement at the predicted mean gains."""
+
+
+def channel_map_kwargs(env: gym.Env) -> dict[str, Any]:
+    """What the quantile floors read from ``env``'s static configuration: the fading law
+    (per-cycle coefficient, nominal path gain), the CSI settings and the observation layout."""
+    from sc3env.channel import ChannelParams
+
+    u = env.unwrapped
+    sc = u.scenario
+    params = ChannelParams.from_scenario(sc)
+    if params.fading != "rayleigh":
+        raise ValueError(f"floor_gain='quantile' needs fading='rayleigh', got {params.fading!r}")
+    k = int(sc.n_loops)
+    base = 9 * k + (k if sc.cost_mode == "dynamic" else 0)
+    flag = sc.csi_age_feature
+    if flag is None:
+        flag = bool(sc.csi_delay or sc.csi_history or sc.csi_noise_std_db or sc.csi_estimation_nmse)
+    return {
+        "fading_coefficient": [float(a) for a in params.cycle_fading_coefficient],
+        "nominal_gain": [float(g) for g in 10.0 ** (-params.static_path_loss_db.reshape(-1) / 10)],
+        "csi_delay": int(sc.csi_delay),
+        "csi_nmse": float(sc.csi_estimation_nmse),
+        "age_col": base if flag else None,
+        "history_col": base + (k if flag else 0),
+        "csi_history": int(sc.csi_history),
+    }
 
 
 def static_map_kwargs(env: gym.Env, what: str) -> dict[str, Any]:
@@ -141,6 +199,9 @@ class RequirementMap:
         floor_scale: float = 1.0,
         ul_residual: float = 0.0,
         served_rule: str = "cost",
+        floor_gain: str = "observed",
+        quantile_range: Any = (1e-3, 0.5),
+        channel: dict[str, Any] | None = None,
     ) -> None:
         loops = tuple(loops)
         if not loops:
@@ -161,6 +222,25 @@ class RequirementMap:
         self.floor_scale = float(floor_scale)
         self.ul_residual = float(ul_residual)
         self.served_rule = served_rule
+        if floor_gain not in FLOOR_GAINS:
+            raise ValueError(f"floor_gain must be one of {FLOOR_GAINS}, got {floor_gain!r}")
+        self.floor_gain = floor_gain
+        q_lo, q_hi = (float(q) for q in quantile_range)
+        if not 0.0 < q_lo <= q_hi < 1.0:
+            raise ValueError(f"quantile_range must be 0 < lo <= hi < 1, got {quantile_range!r}")
+        self.quantile_range = (q_lo, q_hi)
+        self.channel = None
+        if floor_gain == "quantile":
+            if channel is None:
+                raise ValueError(
+                    "floor_gain='quantile' needs the channel (RequirementMap.from_env)"
+                )
+            if self.ul_residual > 0:
+                raise ValueError("floor_gain='quantile' uses a_ul for the quantiles: ul_residual=0")
+            self.channel = dict(channel)
+            a = np.asarray(channel["fading_coefficient"], dtype=float)
+            self._a_link = np.concatenate([a, a])
+            self._nominal = np.asarray(channel["nominal_gain"], dtype=float)
 
         def arr(f: str) -> np.ndarray:
             return np.array([float(getattr(lp, f)) for lp in loops])
@@ -187,8 +267,7 @@ class RequirementMap:
             strict=True,
         )
         if self.k <= ENUMERATE_MAX_K:
-            idx = np.arange(2**self.k)[:, None]
-            self._subsets = ((idx >> np.arange(self.k)) & 1).astype(bool)
+            self._subsets = all_subsets(self.k)
             # Normalized so that the bandwidth tie-break (< 1e-9) never outweighs a penalty.
             pen = self.penalty / max(float(self.penalty.max()), 1e-300)
             self._subset_penalty = self._subsets.astype(float) @ np.maximum(pen, 1e-6)
@@ -197,11 +276,15 @@ class RequirementMap:
     @classmethod
     def from_env(cls, env: gym.Env, **options: Any) -> RequirementMap:
         """The map for ``env``'s scenario (static configuration only)."""
+        if options.get("floor_gain") == "quantile" and "channel" not in options:
+            options = {**options, "channel": channel_map_kwargs(env)}
         return cls(**static_map_kwargs(env, "structure 'requirement'"), **options)
 
     @property
     def n_features(self) -> int:
-        return 2 * self.k + 1 if self.features else 0
+        if not self.features:
+            return 0
+        return (3 if self.floor_gain == "quantile" else 2) * self.k + 1
 
     def observation_space(self) -> spaces.Box:
         """The policy's observation space: the env's plus the features."""
@@ -216,6 +299,8 @@ class RequirementMap:
         k = self.k
         x = obs[:, : 2 * k].astype(np.float64)
         g = 10.0 ** ((GAIN_SPAN_DB * x + self.center_db) / 10.0)
+        if self.floor_gain == "quantile":
+            return self._quantile_plan(obs, g)
         c_u = self.c_per_gain_ul * g[:, :k]
         c_d = self.c_per_gain_dl * g[:, k:]
         req = bandwidth_for_task_bits(
@@ -227,6 +312,85 @@ class RequirementMap:
         slack = self.bandwidth_hz - floor.sum(axis=1)
         return Plan(obs, c_u, c_d, req, served, floor, slack)
 
+    # -- quantile floors (floor_gain="quantile") ---------------------------------------
+    def conditional_law(
+        self, obs: np.ndarray, gains: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(L, m, s)`` ``(N, 2K)``: each link's law ``g = L p``, ``p ~ (s/2) ncx2(2, 2m/s)``
+        given the observation (module docstring)."""
+        ch = self.channel
+        k = self.k
+        e = ch["csi_nmse"]
+        w = ch["csi_history"]
+        col = ch["history_col"]
+        powers = [gains]
+        for j in range(w):
+            xh = obs[:, col + 2 * k * j : col + 2 * k * (j + 1)].astype(np.float64)
+            powers.append(10.0 ** ((GAIN_SPAN_DB * xh + self.center_db) / 10.0))
+        total = np.sum(powers, axis=0)
+        large = (total / (1.0 - e) + _PRIOR_WEIGHT * self._nominal) / (len(powers) + _PRIOR_WEIGHT)
+        if ch["age_col"] is not None:
+            age = np.rint(obs[:, ch["age_col"]].astype(np.float64) * MAX_CSI_DELAY)[:, None]
+        else:
+            age = np.full((obs.shape[0], 1), float(ch["csi_delay"]))
+        a2d = np.power(self._a_link[None], 2.0 * age)
+        s = np.maximum(1.0 - a2d * (1.0 - e), 0.0)
+        return large, a2d * gains / large, s
+
+    def quantile_gains(
+        self, law: tuple[np.ndarray, np.ndarray, np.ndarray], q: np.ndarray
+    ) -> np.ndarray:
+        """Gains ``(N, 2K)`` at the per-loop lower quantiles ``q`` ``(N, K)``."""
+        large, m, s = law
+        qq = np.concatenate([q, q], axis=1)
+        tiny = s < 1e-9 * np.maximum(m, 1e-300)
+        s_ = np.where(tiny, 1.0, s)
+        p = 0.5 * s_ * special.chndtrix(qq, 2.0, 2.0 * m / s_)
+        return large * np.where(tiny, m, np.maximum(p, 1e-300))
+
+    def _requirement(self, gains: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        k = self.k
+        c_u = self.c_per_gain_ul * gains[:, :k]
+        c_d = self.c_per_gain_dl * gains[:, k:]
+        req = bandwidth_for_task_bits(
+            c_u, c_d, self.rho, self.gamma_s_per_bit, self.cycle_s, self.task_bits_req
+        )
+        return c_u, c_d, np.asarray(req, dtype=float) * self.floor_scale
+
+    def quantiles(self, a_q: np.ndarray) -> np.ndarray:
+        """Per-loop quantile levels for the policy's ``a_ul`` half in [-1, 1]."""
+        q_lo, q_hi = self.quantile_range
+        t = 0.5 * (np.clip(a_q, -1.0, 1.0) + 1.0)
+        return q_lo * (q_hi / q_lo) ** t
+
+    def _quantile_plan(self, obs: np.ndarray, gains: np.ndarray) -> Plan:
+        law = self.conditional_law(obs, gains)
+        large, m, s = law
+        n = obs.shape[0]
+        ref = self.quantiles(np.zeros((n, self.k)))
+        # One requirement solve for the middle-quantile gains and the mean gains.
+        both = np.concatenate([self.quantile_gains(law, ref), large * (m + s)])
+        c_u, c_d, req = self._requirement(both)
+        c_u, c_d, req, mean_req = c_u[:n], c_d[:n], req[:n], req[n:]
+        served = self.served_set(req)
+        floor = np.where(served, req, 0.0)
+        slack = self.bandwidth_hz - floor.sum(axis=1)
+        return Plan(obs, c_u, c_d, req, served, floor, slack, law, mean_req)
+
+    def _quantile_allocation(
+        self, plan: Plan, a: np.ndarray, p: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        gains = self.quantile_gains(plan.law, self.quantiles(a[:, self.k :]))
+        c_u, c_d, req = self._requirement(gains)
+        served = self.served_set(req)
+        floor = np.where(served, req, 0.0)
+        slack = np.maximum(self.bandwidth_hz - floor.sum(axis=1), 0.0)
+        sol = solve_p3(c_u, c_d, self.rho, floor + slack[:, None] * p)
+        return (
+            np.asarray(sol.bandwidth_ul_hz, dtype=float),
+            np.asarray(sol.bandwidth_dl_hz, dtype=float),
+        )
+
     def served_set(self, requirement_hz: np.ndarray) -> np.ndarray:
         """Loops whose floors are granted ``(N, K)``: all when they fit together (with some
         slack); otherwise the set whose floors fit that leaves the least penalty unpaid (the
@@ -237,11 +401,7 @@ class RequirementMap:
         cap = self.bandwidth_hz * (1.0 - 1e-6)
         finite = np.isfinite(req)
         if self.k > ENUMERATE_MAX_K:
-            order = np.argsort(req, axis=1, kind="stable")
-            fits = np.cumsum(np.take_along_axis(req, order, axis=1), axis=1) < cap
-            served = np.zeros(req.shape, dtype=bool)
-            np.put_along_axis(served, order, fits, axis=1)
-            return served
+            return greedy_served(req, cap)
         subsets = self._subsets  # (2^K, K) bool
         total = np.where(finite, req, 2.0 * cap) @ subsets.T.astype(float)  # (N, 2^K)
         fits = total < cap
@@ -261,10 +421,18 @@ class RequirementMap:
                 np.minimum(share, 2.0) - 1.0,
                 np.where(plan.served, 1.0, -1.0),
                 (2.0 * plan.slack_hz / self.bandwidth_hz - 1.0)[:, None],
-            ],
+            ]
+            + (
+                []
+                if plan.mean_requirement_hz is None
+                else [np.minimum(self._share(plan.mean_requirement_hz), 2.0) - 1.0]
+            ),
             axis=1,
         )
         return np.concatenate([plan.obs, np.clip(feats, -1.0, 1.0).astype(np.float32)], axis=1)
+
+    def _share(self, req: np.ndarray) -> np.ndarray:
+        return np.where(np.isfinite(req), req / self.bandwidth_hz, 2.0)
 
     def allocation(self, plan: Plan, action: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(B_u, B_d)`` ``(N, K)`` for policy actions ``(N, 2K)`` (or ``(2K,)``)."""
@@ -275,6 +443,8 @@ class RequirementMap:
         logits = KAPPA_SHARE * a[:, :k]
         e = np.exp(logits - logits.max(axis=1, keepdims=True))
         p = e / e.sum(axis=1, keepdims=True)
+        if self.floor_gain == "quantile":
+            return self._quantile_allocation(plan, a, p)
         if self.served_rule == "cost" and k <= COST_ENUMERATE_MAX_K:
             b_u, b_d = self._cheapest_floors(plan, p)
         else:
@@ -339,6 +509,8 @@ class RequirementMap:
             "floor_scale": self.floor_scale,
             "ul_residual": self.ul_residual,
             "served_rule": self.served_rule,
+            "floor_gain": self.floor_gain,
+            "quantile_range": list(self.quantile_range),
         }
 
 
@@ -347,6 +519,8 @@ STRUCTURE_DEFAULTS: dict[str, Any] = {
     "floor_scale": 1.0,
     "ul_residual": 0.0,
     "served_rule": "cost",
+    "floor_gain": "observed",
+    "quantile_range": [1e-3, 0.5],
 }
 """Defaults of ``structure_kwargs`` (``train.py`` records them resolved in ``config.json``)."""
 
@@ -369,7 +543,7 @@ def structure_map(
         raise ValueError(f"structure must be one of {STRUCTURES}, got {structure!r}")
     if name == "none":
         return None
-    from agents.factory import ENV_ID
+    from sc3env import ENV_ID
 
     env = gym.make(ENV_ID, **env_kwargs)
     try:

@@ -2,6 +2,10 @@
 paper's two comparison schemes, the exact joint multi-loop optimum, and every scheme as a
 policy for the env."""
 
+# The causal schemes and the planning references add themselves to SCHEMES when imported.
+from baselines import causal as _causal  # noqa: F401
+from baselines import causal_mpc as _causal_mpc  # noqa: F401
+from baselines import sequential as _sequential  # noqa: F401
 from baselines.joint import JointProblem, JointSolution, solve_joint
 from baselines.optimal import (
     loop_snr_coefficients,

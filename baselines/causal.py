@@ -11,8 +11,9 @@ shown cycle and the fading coefficient, never a realized small-scale gain).
 * :class:`CertaintyEquivalent`: the exact joint optimum on the latest observed gains.
 * :class:`Predictive`: the exact joint optimum on the MMSE prediction of this cycle's gains.
   Rayleigh AR(1) with an MMSE estimate of normalized error ``e`` seen ``d`` cycles ago:
-  ``E[g | y] = a^(2d) y + L (1 - a^(2d) (1 - e))`` (``e = 0``: the note's formula); Rician
-  links and dB noise: the linear MMSE predictor from the exact second moments.
+  ``E[g | y] = a^(2d) y + L (1 - a^(2d) (1 - e))`` (``e = 0``: the plain AR(1) predictor); Rician
+  links and dB noise: the linear MMSE predictor from the exact second moments. With
+  ``channel_model="tdl"`` (Sionna's TDL, Jakes fading) ``a^d`` is ``J0(2 pi f_D d T)``.
 * :class:`Stochastic`: the Bayes-optimal one-step allocation, minimizing the expected summed
   capped cost under the conditional law of this cycle's gains (Rayleigh:
   ``|h_t|^2 | y ~ (s/2) ncx2(2, 2 m / s)``, ``m = a^(2d) y / L``, ``s = 1 - a^(2d) (1 - e)``;
@@ -274,6 +275,10 @@ class CausalScheme(JointOptimal):
         self.b2 = 1.0 / (kf + 1.0)  # diffuse power
         self.nominal = np.exp(-params.static_path_loss_db.reshape(-1) * _LN10_10)  # (2K,)
         self._known_a = params.cycle_fading_coefficient
+        # TDL backend (sc3env/sionna_channel.py): Jakes' correlation J0(d x) at lag d,
+        # x = 2 pi f_D T, instead of the AR(1) a^d; the LoS phase turns by 0.7 x per cycle.
+        self._jakes = params.channel_model == "tdl"
+        self._known_x = np.tile(2.0 * math.pi * params.doppler_hz * params.cycle_s, 2)  # (2K,)
         dynamic = sc.cost_mode == "dynamic"
         flag = sc.csi_age_feature
         if flag is None:
@@ -396,6 +401,19 @@ class CausalScheme(JointOptimal):
         a_loop = (npairs * a_hat + 2.0 * w0 * a_prior) / (npairs + 2.0 * w0)
         return large, np.concatenate([a_loop, a_loop], axis=1)
 
+    def _jakes_correlation(self, a: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, ...]:
+        """TDL: ``(J0(d x), cos(0.7 d x))`` per link, the diffuse gain's correlation at lag
+        ``d`` and the LoS phase's drift; ``x = 2 pi f_D T`` (known statistics) or, estimated,
+        the main-lobe inverse of ``a = J0(x)`` (``x`` in ``[0, 2.405]``)."""
+        from sc3env.sionna_channel import LOS_ANGLE_RAD
+
+        if self.statistics == "known":
+            x = np.broadcast_to(self._known_x, a.shape)
+        else:
+            grid = np.linspace(0.0, 2.404825557695773, 513)  # J0 decreases to its first zero
+            x = np.interp(np.clip(a, 0.0, 1.0), special.j0(grid)[::-1], grid[::-1])
+        return special.j0(d * x), np.cos(math.cos(LOS_ANGLE_RAD) * d * x)
+
     def _power_posterior(self, yl: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Posterior mean and variance of the shown estimate's normalized power ``p = L^-1
         |mu + b xhat|^2`` given the dB-noisy observation ``yl = p e^(sigma n)`` (exact up to
@@ -428,9 +446,11 @@ class CausalScheme(JointOptimal):
         d = np.broadcast_to(age[:, None], y.shape).astype(float)
         yl = y / large
         e = self.nmse
+        if self._jakes:  # correlation at lag d: J0(d x) (docs/channels.md), LoS drift
+            rho_d, los_d = self._jakes_correlation(a, d)
         if self.fading == "rayleigh":
             # Exact given the estimate: h_t | xhat_{t-d} ~ CN(a^d xhat, 1 - a^(2d) (1 - e)).
-            a2d = np.power(a, 2.0 * d)
+            a2d = rho_d * rho_d if self._jakes else np.power(a, 2.0 * d)
             s = 1.0 - a2d * (1.0 - e)
             if self.noise_db == 0.0:
                 return large, a2d * yl, s
@@ -438,8 +458,10 @@ class CausalScheme(JointOptimal):
             mean = a2d * pm + s
             var = s * s + 2.0 * a2d * pm * s + a2d * a2d * pv
         else:  # Rician: the linear MMSE predictor from the estimate's power
-            c = self.b2 * (1.0 - e) * np.power(a, d)
+            c = self.b2 * (1.0 - e) * (rho_d if self._jakes else np.power(a, d))
             cov = c * c + 2.0 * self.mu2 * c
+            if self._jakes:  # LoS phase turned by 0.7 d x: Cov = c^2 + 2 mu2 c cos(0.7 d x)
+                cov = c * c + 2.0 * self.mu2 * c * los_d
             var_hat = (self.b2 * (1.0 - e)) ** 2 + 2.0 * self.mu2 * self.b2 * (1.0 - e)
             kappa = cov / var_hat
             pm, pv = self._power_posterior(yl)

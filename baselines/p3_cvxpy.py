@@ -8,7 +8,7 @@
 ``R`` is concave and positive, so ``1/R`` is convex and (P3) is a convex program; in DCP form
 ``R(B) = -rel_entr(B, B + c) / ln 2`` (an exponential cone). Written plainly in hertz the cone
 arguments span ten orders of magnitude and the solvers report ``optimal`` for answers that are
-off by 50% (``shared/notes/model.md`` section 5). This module therefore solves a rescaled
+off by 50% (``docs/model.md``, "Numerics"). This module therefore solves a rescaled
 problem whose every cone argument is O(1):
 
 * bandwidth as a fraction ``x = B / B_max`` of the budget, so ``x_u + x_d <= 1``;

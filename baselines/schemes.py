@@ -387,15 +387,9 @@ SCHEMES: dict[str, type[Scheme]] = {
     for cls in (JointOptimal, PerLoopOptimal, Static5G, SumRate, EqualShare, RandomScheme)
 }
 
-# The dynamic mode's planning references (privileged, non-causal) build on Scheme above, so
-# they are imported here, after it: the import order cannot cycle.
-from baselines.sequential import MPC1, MPC2, MPC5, Clairvoyant  # noqa: E402
-
-SCHEMES.update({cls.name: cls for cls in (Clairvoyant, MPC1, MPC2, MPC5)})
-
-# The causal schemes under imperfect CSI register themselves at the end of their module
-# (a plain import: safe whichever of the two modules is imported first).
-import baselines.causal  # noqa: E402, F401
+# The planning references (baselines.sequential) and the causal schemes (baselines.causal)
+# build on Scheme above and add themselves to SCHEMES at the end of their modules; the
+# package's __init__ imports both, so SCHEMES is complete after any import of baselines.
 
 
 def make_scheme(name: str, env: Any, **kwargs: Any) -> Scheme:

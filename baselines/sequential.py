@@ -56,7 +56,7 @@ import cvxpy as cp
 import numpy as np
 
 from baselines.p3 import solve_p3
-from baselines.schemes import CellState, JointOptimal, Scheme
+from baselines.schemes import SCHEMES, CellState, JointOptimal, Scheme
 from sc3env.config import LoopConfig
 from sc3env.control import dynamic_entropy_step
 from sc3env.cycle import optimal_times
@@ -773,3 +773,6 @@ class MPC5(MPC):
 
     name = "MPC-H5"
     default_horizon = 5
+
+
+SCHEMES.update({cls.name: cls for cls in (Clairvoyant, MPC1, MPC2, MPC5)})

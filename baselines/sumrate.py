@@ -9,7 +9,7 @@ Section IV of the paper replicates El-Hajj et al. [ref1] as (at full power and `
                  B_u + B_d <= B_max
 
 The text writes the objective as ``rho D_u + D_d`` (``w_u = rho, w_d = 1``; the default here);
-the note ``shared/notes/model.md`` (section 1) observes that the Fig. 3 narrative fits the raw
+``docs/model.md`` ("The comparison schemes") shows that the Fig. 3 narrative fits the raw
 sum ``D_u + D_d``. Both are a parameter.
 
 **Inner problem (fixed bandwidths) in closed form.** With ``w > 0`` the rate constraints are

@@ -10,18 +10,27 @@ shared machine run it a few times, the ratios are what compare):
 * vector env: env-steps/s of ``MultiLoopVectorEnv`` (N = 1024, K = 8) and of Gymnasium's
   ``CartPoleVectorEnv`` (N = 1024), both from ``gymnasium.make_vec(...,
   vectorization_mode="vector_entry_point")``; target ratio >= 1;
-* loop-cycles/s (env-steps/s times K).
+* loop-cycles/s (env-steps/s times K);
+* channel backends (``--backends``, ``docs/channels.md``): for ``gauss_markov`` and ``tdl``
+  (Sionna TR 38.901 TDL-A, the ``sionna`` extra), the reset cost per episode (channel
+  trace generation included) and the steps/s within an episode and over whole episodes
+  (resets included), single env (K = 4) and vector env (``--backend-envs``, K = 4).
+  ``--backends-only`` skips the CartPole comparison.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import time
 from collections.abc import Callable
+from typing import Any
 
 import gymnasium as gym
+import numpy as np
 
 import sc3env  # noqa: F401  (registers sc3env/MultiLoop-v0)
+from sc3env import ENV_ID
 
 
 def _single_rate(env: gym.Env, seconds: float, seed: int = 0) -> float:
@@ -59,6 +68,62 @@ def _vector_rate(envs: gym.vector.VectorEnv, seconds: float, seed: int = 0) -> f
             return n * envs.num_envs / (now - t0)
 
 
+def _backend_rates(make: Callable[[], Any], episodes: int, n_envs: int) -> dict[str, float]:
+    """Reset cost (s per episode, the best of ``episodes``), env-steps/s within episodes
+    and env-steps/s of whole episodes (resets included) of the env ``make()`` builds."""
+    env = make()
+    shape = env.action_space.shape
+    action = np.zeros(shape, dtype=np.float32)
+    horizon = env.unwrapped.scenario.horizon if n_envs == 1 else env.scenario.horizon
+    env.reset(seed=0)  # warm-up (imports, caches)
+    best_reset = best_step = math.inf
+    for i in range(episodes):
+        t0 = time.perf_counter()
+        env.reset(seed=i + 1)
+        t1 = time.perf_counter()
+        for _ in range(horizon - 1):  # the last step would autoreset a vector env
+            env.step(action)
+        t2 = time.perf_counter()
+        best_reset = min(best_reset, t1 - t0)
+        best_step = min(best_step, (t2 - t1) / (horizon - 1))
+    return {
+        "reset_s_per_episode": best_reset,
+        "env_steps_per_s": n_envs / best_step,
+        "env_steps_per_s_with_resets": n_envs * horizon / (best_reset + horizon * best_step),
+    }
+
+
+def backends(episodes: int = 5, n_envs: int = 64, n_loops: int = 4) -> list[tuple[str, float]]:
+    """Rows of the backend comparison (``tdl`` only where Sionna is installed)."""
+    from sc3env.env import MultiLoopEnv
+    from sc3env.vector import MultiLoopVectorEnv
+
+    models = ["gauss_markov"]
+    try:
+        import sionna.phy  # noqa: F401
+    except ImportError:
+        print("sionna not installed (pip install 'sc3env[sionna]'): tdl skipped")
+    else:
+        models.append("tdl")
+    rows = []
+    for model in models:
+        for n in (1, n_envs):
+            kw = {"scenario": "default", "n_loops": n_loops, "channel_model": model}
+            if n == 1:
+                r = _backend_rates(lambda kw=kw: MultiLoopEnv(**kw), episodes, 1)
+            else:
+                r = _backend_rates(
+                    lambda kw=kw, n=n: MultiLoopVectorEnv(num_envs=n, **kw), episodes, n
+                )
+            label = f"{model}, {'single' if n == 1 else f'vector N={n}'}, K={n_loops}"
+            rows += [
+                (f"{label}: reset ms/episode", 1e3 * r["reset_s_per_episode"]),
+                (f"{label}: env-steps/s", r["env_steps_per_s"]),
+                (f"{label}: env-steps/s with resets", r["env_steps_per_s_with_resets"]),
+            ]
+    return rows
+
+
 def _best(fn: Callable[[], float], repeats: int) -> float:
     return max(fn() for _ in range(repeats))
 
@@ -70,9 +135,19 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     parser.add_argument("--num-envs", type=int, default=1024)
     parser.add_argument("--single-loops", type=int, default=4)
     parser.add_argument("--vector-loops", type=int, default=8)
+    parser.add_argument("--backends", action="store_true", help="also compare channel backends")
+    parser.add_argument("--backends-only", action="store_true", help="only the backends")
+    parser.add_argument("--backend-envs", type=int, default=64, help="vector env size there")
+    parser.add_argument("--backend-episodes", type=int, default=5, help="episodes (best of)")
     args = parser.parse_args(argv)
+    if args.backends or args.backends_only:
+        rows_b = backends(args.backend_episodes, args.backend_envs, args.single_loops)
+        for name, value in rows_b:
+            print(f"{name:58s} {value:14.4g}")
+        if args.backends_only:
+            return dict(rows_b)
 
-    mine = gym.make("sc3env/MultiLoop-v0", n_loops=args.single_loops)
+    mine = gym.make(ENV_ID, n_loops=args.single_loops)
     cart = gym.make("CartPole-v1")
     print(f"single env wrappers: {mine}  vs  {cart}")
     s_mine = s_cart = 0.0
@@ -85,7 +160,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
 
     n = args.num_envs
     vmine = gym.make_vec(
-        "sc3env/MultiLoop-v0",
+        ENV_ID,
         num_envs=n,
         vectorization_mode="vector_entry_point",
         n_loops=args.vector_loops,

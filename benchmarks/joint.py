@@ -33,14 +33,14 @@ from scipy.optimize import minimize
 
 from baselines.joint import (
     JointProblem,
-    _evaluate,
     bandwidth_for_task_bits,
     penalty_task_bits,
     solve_joint,
 )
+from baselines.joint_newton import _evaluate
 from baselines.schemes import SCHEMES, JointOptimal, read_cell_state
-from evaluation.rollout import run_episode
 from sc3env import ENV_ID
+from sc3env.rollout import run_episode
 
 
 def _problem(env: gym.Env) -> JointProblem:

@@ -43,6 +43,7 @@ import numpy as np
 
 from evaluation.cli import ArgumentParser
 from evaluation.plotting import pyplot
+from sc3env import ENV_ID
 from sc3env.control import Plant, dynamic_cost, dynamic_entropy_step, lqr_cost_bound
 from sc3env.plant_sim import (
     AUTO_ENTROPY_MIN_DIM,
@@ -460,7 +461,7 @@ def speed(seed: int, quick: bool) -> dict[str, Any]:
 
         import sc3env  # noqa: F401  (registers the env, if it exists)
 
-        env = gym.make("sc3env/MultiLoop-v0", n_loops=4, cost_mode="stationary")
+        env = gym.make(ENV_ID, n_loops=4, cost_mode="stationary")
         env.reset(seed=seed)
         action = env.action_space.sample()
         for _ in range(3):
@@ -473,7 +474,7 @@ def speed(seed: int, quick: bool) -> dict[str, Any]:
         from sc3env.scenario import register_cost_mode
 
         register_cost_mode("simulated", "sc3env.plant_sim:SimulatedCostModel")
-        env = gym.make("sc3env/MultiLoop-v0", n_loops=4, cost_mode="simulated")
+        env = gym.make(ENV_ID, n_loops=4, cost_mode="simulated")
         env.reset(seed=seed)
         for _ in range(3):
             env.step(action)

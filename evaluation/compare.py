@@ -23,7 +23,8 @@ Output in ``--out DIR``:
 
 Jobs ``(policy, scenario, value, seed)`` run in parallel on local cores
 (``ProcessPoolExecutor``, spawn; ``--workers 1`` runs in-process) or on a Ray cluster
-(``--backend ray``; ``pip install -e .[ray]``). All columns but the timing ones
+(``--backend ray --ray-address HOST:PORT``; ``pip install -e .[ray]``; ``docs/ray.md``:
+Ray reruns a job whose worker died, each row is kept once). All columns but the timing ones
 (:data:`TIMING_COLUMNS`) are deterministic: the same seeds give the same table exactly,
 whatever the backend or the number of workers.
 """
@@ -48,19 +49,34 @@ import time
 import traceback
 from collections import deque
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 
 from evaluation.cli import ArgumentParser, UsageError
+from evaluation.results import (
+    BOUND_POLICY,
+    COLUMNS,
+    ROLES,
+    TIMING_COLUMNS,
+    TRACE_NEUTRAL_PARAMS,
+    JobResult,
+    Outcome,
+    ReportSpec,
+    Sweep,
+    parse_value,
+)
 from sc3env.provenance import package_versions
 
 __all__ = [
+    "BOUND_POLICY",
     "COLUMNS",
     "DEFAULT_SCHEMES",
+    "ROLES",
     "TIMING_COLUMNS",
+    "TRACE_NEUTRAL_PARAMS",
     "Args",
     "Job",
     "PolicySpec",
@@ -72,39 +88,10 @@ __all__ = [
 
 DEFAULT_SCHEMES = ("JointOptimal", "PerLoopOptimal", "SumRate", "EqualShare", "Static5G")
 REFERENCE = "JointOptimal"
-
-COLUMNS = (
-    "policy",
-    "kind",
-    "privileged",
-    "scenario",
-    "param",
-    "value",
-    "seed",
-    "n_loops",
-    "steps",
-    "summed_excess_cost",
-    "summed_lqr_cost",
-    "summed_lqr_floor",
-    "unstable_fraction",
-    "p95_cycle_excess_cost",
-    "mean_task_bits",
-    "mean_reward",
-    "decision_time_mean_s",
-    "decision_time_p95_s",
-    "wall_time_s",
-    "trace_sha",
-    "config_sha256",
-    "sc3env_version",
-    "cost_mode",
-    "scenario_name",
-)
-"""Columns of ``results.csv`` (costs: summed over loops, mean over cycles). ``cost_mode`` is
-the cost model every run is scored with; ``scenario_name`` the scenario's ``name`` (plots and
-the report use it; ``scenario`` is the preset or file as given)."""
-
-TIMING_COLUMNS = ("decision_time_mean_s", "decision_time_p95_s", "wall_time_s")
-"""Measured wall-clock columns: the only ones that differ between identical runs."""
+DEFAULT_MPC = (2,)
+"""MPC horizons added in the dynamic mode when ``--mpc`` is not given (and the clairvoyant
+bound is on): ``MPC-H2`` (about 3x a JointOptimal run; ``MPC-H5`` costs about 7x, ask for it
+with ``--mpc 2 5``)."""
 
 Backend = Literal["local", "ray"]
 
@@ -112,24 +99,6 @@ Backend = Literal["local", "ray"]
 # --------------------------------------------------------------------------------------------
 # Options
 # --------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class Sweep:
-    """One swept env kwarg (a :class:`sc3env.scenario.Scenario` field or ``n_loops``)."""
-
-    param: str
-    values: tuple[Any, ...]
-
-    @classmethod
-    def parse(cls, text: str) -> Sweep:
-        name, sep, rest = text.partition("=")
-        if not sep or not name.strip() or not rest.strip():
-            raise ValueError(f"--sweep wants PARAM=v1,v2,..., got {text!r}")
-        values = tuple(parse_value(v) for v in rest.split(",") if v.strip())
-        if len(set(map(repr, values))) != len(values):
-            raise ValueError(f"--sweep {name}: repeated values in {rest!r}")
-        return cls(name.strip(), values)
-
-
 @dataclass(frozen=True)
 class Args:
     """Options of ``evaluate.py compare``."""
@@ -159,6 +128,14 @@ class Args:
     """``ray.init(address=...)``; None starts a local Ray instance."""
     progress: bool = True
     plots: bool = True
+    clairvoyant: bool | None = None
+    """Dynamic mode: run ``Clairvoyant`` on every trace and report its certified lower bound
+    and each policy's share of the room between the myopic optimum and it. None (default):
+    on for every dynamic-mode value the sequential schemes support; True: required (an
+    error where none is supported); False: off."""
+    mpc: tuple[int, ...] | None = None
+    """Dynamic mode: MPC horizons to add as ``MPC-H<h>`` rows (perfect lookahead). None
+    (default): :data:`DEFAULT_MPC` where the clairvoyant bound is on; ``()``: none."""
 
     def __post_init__(self) -> None:
         if not self.scenarios:
@@ -203,23 +180,28 @@ class Args:
         unknown = [s for s in self.schemes if s not in SCHEMES]
         if unknown:
             raise ValueError(f"unknown scheme(s) {unknown}; choose from {sorted(SCHEMES)}")
+        bad_h = [
+            h for h in self.mpc or () if isinstance(h, bool) or not isinstance(h, int) or h < 1
+        ]
+        if bad_h:
+            raise ValueError(f"--mpc horizons must be integers >= 1, got {bad_h}")
+        if self.mpc is not None and len(set(self.mpc)) != len(self.mpc):
+            raise ValueError(f"--mpc: repeated horizons in {self.mpc}")
+
+    def report_spec(self) -> ReportSpec:
+        """What the report needs of these options."""
+        return ReportSpec(
+            out=Path(self.out),
+            scenarios=tuple(self.scenarios),
+            seeds=tuple(self.seeds),
+            reference=self.reference,
+            sweep=self.sweep,
+            plots=self.plots,
+        )
 
     @property
     def n_workers(self) -> int:
         return self.workers if self.workers is not None else (os.cpu_count() or 1)
-
-
-def parse_value(text: str) -> Any:
-    """``"4"`` -> 4, ``"2e5"`` -> 200000.0, ``"true"`` -> True, anything else a string."""
-    s = text.strip()
-    if re.fullmatch(r"[+-]?\d+", s):
-        return int(s)
-    if s.lower() in ("true", "false"):
-        return s.lower() == "true"
-    try:
-        return float(s)
-    except ValueError:
-        return s
 
 
 def _key_value(text: str) -> tuple[str, Any]:
@@ -271,6 +253,23 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
     p.add_argument("--ray-address", default=None, help="Ray cluster address (default: local)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-plots", action="store_true", help="skip the PNGs")
+    p.add_argument(
+        "--clairvoyant",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="dynamic mode: the Clairvoyant schedule, its certified lower bound and each "
+        "policy's share of the room between myopic and the bound (default: on in dynamic mode)",
+    )
+    p.add_argument(
+        "--mpc",
+        type=int,
+        nargs="*",
+        default=None,
+        metavar="H",
+        help="dynamic mode: MPC horizons (perfect lookahead) to add as MPC-H<H> rows "
+        f"(default: {' '.join(map(str, DEFAULT_MPC))} with the clairvoyant bound; "
+        "--mpc alone: none)",
+    )
     ns = p.parse_args(argv)
     if ns.n_seeds is not None:
         if ns.n_seeds < 1:
@@ -299,6 +298,8 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
             ray_address=ns.ray_address,
             progress=not ns.no_progress,
             plots=not ns.no_plots,
+            clairvoyant=ns.clairvoyant,
+            mpc=None if ns.mpc is None else tuple(ns.mpc),
         )
     except ValueError as exc:
         p.error(str(exc))
@@ -319,17 +320,41 @@ class PolicySpec:
     path: str | None = None
     trained_env_kwargs: tuple[tuple[str, Any], ...] = ()
     """Agents: the env kwargs they were trained on."""
+    noncausal: bool = False
+    """Reads future channels (the dynamic mode's planning references)."""
+
+    @property
+    def role(self) -> str:
+        """``oracle`` (privileged) or ``causal`` (reads only the observation)."""
+        return "oracle" if self.privileged else "causal"
+
+
+_MPC_NAME = re.compile(r"MPC-H([1-9]\d*)")
+
+
+def _scheme_class(name: str) -> Any:
+    """The scheme class of a name: ``SCHEMES``, or ``MPC-H<h>`` for any horizon ``h``."""
+    from baselines.schemes import SCHEMES
+
+    if name in SCHEMES:
+        return SCHEMES[name]
+    if _MPC_NAME.fullmatch(name):
+        from baselines.sequential import MPC
+
+        return MPC
+    raise KeyError(name)
 
 
 def scheme_spec(name: str) -> PolicySpec:
-    from baselines.schemes import SCHEMES
+    from baselines.sequential import MPC, Clairvoyant
 
-    cls = SCHEMES[name]
+    cls = _scheme_class(name)
     return PolicySpec(
         name=name,
         kind="scheme",
         privileged=bool(cls.privileged),
         env_options=tuple(sorted(cls.env_options.items())),
+        noncausal=issubclass(cls, MPC | Clairvoyant),
     )
 
 
@@ -383,22 +408,6 @@ class Job:
     scenario_name: str = ""
 
 
-@dataclass
-class JobResult:
-    """A job's row plus the per-cycle arrays behind the plots."""
-
-    index: int
-    row: dict[str, Any]
-    per_loop: dict[str, list[float]]
-    cycle_excess: np.ndarray
-    cycle_lqr: np.ndarray
-    bandwidth_ul_hz: np.ndarray
-    bandwidth_dl_hz: np.ndarray
-    stable: np.ndarray
-    cpu_hz: np.ndarray | None = None
-    """``(steps, K)`` CPU of each loop (what the allocation plot shows when it is shared)."""
-
-
 def env_kwargs_for(args: Args, scenario: str, value: Any, policy: PolicySpec) -> dict[str, Any]:
     """The env kwargs of one run: scenario, fixed overrides, sweep value, the policy's needs."""
     kw: dict[str, Any] = {"scenario": scenario, **dict(args.overrides)}
@@ -407,6 +416,10 @@ def env_kwargs_for(args: Args, scenario: str, value: Any, policy: PolicySpec) ->
     if args.sweep is not None:
         kw[args.sweep.param] = value
     kw.update(dict(policy.env_options))
+    if policy.noncausal and args.steps is not None:
+        # A plan over the whole horizon would not bound a run cut at ``steps``: plan that many
+        # cycles (the channel trace does not depend on the horizon).
+        kw["horizon"] = args.steps
     return kw
 
 
@@ -458,6 +471,11 @@ def _policy_factory(job: Job) -> Callable[[Any], Any]:
     if spec.kind == "scheme":
         from baselines.schemes import SCHEMES
 
+        if spec.name not in SCHEMES and _MPC_NAME.fullmatch(spec.name):
+            from baselines.sequential import MPC
+
+            h = int(spec.name[len("MPC-H") :])
+            return lambda env: MPC(env, seed=job.seed, horizon=h)
         cls = SCHEMES[spec.name]
         return lambda env: cls(env, seed=job.seed)
     agent = _load_agent(str(spec.path))
@@ -518,7 +536,22 @@ def run_job(job: Job) -> JobResult:
         "sc3env_version": job.sc3env_version,
         "cost_mode": job.cost_mode,
         "scenario_name": job.scenario_name or job.scenario,
+        "role": job.policy.role,
+        "noncausal": job.policy.noncausal,
+        "bound_certified": None,
     }
+    policy = recorders[0].policy
+    if getattr(policy, "fallbacks", None) is not None:  # MPC: cycles its program failed
+        row["mpc_fallbacks"] = int(policy.fallbacks)
+    bound = None
+    if getattr(policy, "last_bound", None) is not None:  # Clairvoyant
+        lb, plan = policy.last_bound, policy.last_plan
+        bound = {
+            "bound": float(lb.bound),
+            "cap_can_pay": bool(lb.cap_can_pay),
+            "objective": float(plan.objective) if plan is not None else None,
+            "solver_margin": float(lb.solver_margin),
+        }
     band = res.bandwidth_ul_hz + res.bandwidth_dl_hz
     per_loop = {
         "excess_cost": res.excess_cost.mean(axis=0).tolist(),
@@ -536,6 +569,7 @@ def run_job(job: Job) -> JobResult:
         bandwidth_dl_hz=res.bandwidth_dl_hz,
         stable=res.stable.astype(bool),
         cpu_hz=res.cpu_hz,
+        bound=bound,
     )
 
 
@@ -677,45 +711,59 @@ def _run_local(jobs: Sequence[Job], workers: int, bar: Any) -> tuple[list[JobRes
     return out, interrupted
 
 
+RAY_MAX_RETRIES = 3
+"""How many times Ray reruns a job whose worker died (a node lost, the process killed, out
+of memory) before the comparison fails; a job that raises is not rerun (it would again)."""
+
+
+def _ray_run_job(job: Job, agent_files: bytes | None = None) -> JobResult:
+    """A Ray task: :func:`run_job`, an agent read from the folder shipped with the job (the
+    nodes of a cluster need not share a filesystem)."""
+    if agent_files is not None and job.policy.path is not None:
+        from evaluation.ray_cluster import materialized
+
+        local = materialized(agent_files, Path(job.policy.path).name)
+        job = dataclasses.replace(job, policy=dataclasses.replace(job.policy, path=str(local)))
+    return run_job(job)
+
+
 def _run_ray(jobs: Sequence[Job], args: Args, bar: Any) -> tuple[list[JobResult], bool]:
-    try:
-        import ray
-    except ImportError:
-        raise UsageError(
-            "--backend ray needs Ray: pip install -e '.[ray]' (or pip install ray)"
-        ) from None
-    root = Path(__file__).resolve().parents[1]
-    init: dict[str, Any] = {"ignore_reinit_error": True, "include_dashboard": False}
-    if args.ray_address is None:
-        init["num_cpus"] = args.n_workers
-        # Local workers import this checkout (evaluation/ is not an installed package).
-        path = os.pathsep.join(p for p in (str(root), os.environ.get("PYTHONPATH")) if p)
-        init["runtime_env"] = {"env_vars": {"PYTHONPATH": path, "OMP_NUM_THREADS": "1"}}
-    else:
-        init["address"] = args.ray_address
-        init["runtime_env"] = {
-            "working_dir": str(root),
-            "excludes": [".venv/", ".git/", "results/", "*.egg-info/", "__pycache__/"],
-            "env_vars": {"OMP_NUM_THREADS": "1"},
+    """The jobs as Ray tasks (one CPU each; Ray reruns one whose worker died, up to
+    :data:`RAY_MAX_RETRIES` times); each job's result is kept once, whatever the retries."""
+    from evaluation.ray_cluster import connected, pack_folder
+
+    num_cpus = args.n_workers if args.ray_address is None else None
+    with connected(args.ray_address, num_cpus) as ray:
+        remote = ray.remote(num_cpus=1, max_retries=RAY_MAX_RETRIES, retry_exceptions=False)(
+            _ray_run_job
+        )
+        agents = {
+            job.policy.path: ray.put(pack_folder(Path(job.policy.path), top_level_only=True))
+            for job in jobs
+            if job.policy.kind == "agent" and job.policy.path is not None
         }
-    ray.init(**init)
-    remote = ray.remote(num_cpus=1)(run_job)
-    pending = {remote.remote(job): job for job in jobs}
-    out = []
-    try:
-        while pending:
-            done, _ = ray.wait(list(pending), num_returns=1)
-            for ref in done:
-                job = pending.pop(ref)
-                try:
-                    out.append(ray.get(ref))
-                except Exception as exc:
-                    raise _job_failed(job, str(exc)) from exc
-                bar.update()
-    except KeyboardInterrupt:
-        for ref in pending:
-            ray.cancel(ref, force=True)
-        return out, True
+        pending = {remote.remote(job, agents.get(job.policy.path)): job for job in jobs}
+        out: list[JobResult] = []
+        seen: set[int] = set()
+        try:
+            while pending:
+                done, _ = ray.wait(list(pending), num_returns=1)
+                for ref in done:
+                    job = pending.pop(ref)
+                    try:
+                        result = ray.get(ref)
+                    except Exception as exc:
+                        raise _job_failed(job, str(exc)) from exc
+                    if result.index != job.index or result.index in seen:
+                        raise _job_failed(job, f"Ray returned job {result.index} twice")
+                    seen.add(result.index)
+                    out.append(result)
+                    bar.update()
+        except KeyboardInterrupt:
+            return out, True
+        finally:
+            for ref in pending:  # Ctrl-C or a failed job: stop the others now
+                ray.cancel(ref, force=True)
     return out, False
 
 
@@ -792,19 +840,6 @@ def config_hash(config: dict) -> str:
 # --------------------------------------------------------------------------------------------
 # Driver
 # --------------------------------------------------------------------------------------------
-@dataclass
-class Outcome:
-    """What :func:`run` produced."""
-
-    rows: list[dict[str, Any]]
-    results: list[JobResult]
-    config: dict[str, Any]
-    files: list[Path] = field(default_factory=list)
-    notes: list[str] = field(default_factory=list)
-    meta: dict[tuple[str, str], dict[str, Any]] = field(default_factory=dict)
-    """:func:`scenario_meta` of the run (names, cost modes, shared CPU)."""
-
-
 def scenario_meta(args: Args) -> dict[tuple[str, str], dict[str, Any]]:
     """Per (scenario as given, repr(value)): the scenario's ``name`` (made unique across the
     given scenarios), ``cost_mode`` and ``cpu_shared``, as the env resolves them."""
@@ -827,8 +862,19 @@ def scenario_meta(args: Args) -> dict[tuple[str, str], dict[str, Any]]:
                 "name": label,
                 "cost_mode": sc.cost_mode,
                 "cpu_shared": bool(sc.cpu_shared),
+                "time_control": sc.time_control,
             }
     return out
+
+
+def _plans_here(m: dict[str, Any]) -> bool:
+    """Whether the sequential schemes (Clairvoyant, MPC) run on a (scenario, value) of
+    :func:`scenario_meta`: dynamic cost mode, per-loop CPUs, closed-form times."""
+    return (
+        m["cost_mode"] == "dynamic"
+        and not m["cpu_shared"]
+        and m.get("time_control", "closed_form") == "closed_form"
+    )
 
 
 def make_jobs(
@@ -844,8 +890,11 @@ def make_jobs(
     jobs = []
     for scenario in args.scenarios:
         for value in values:
+            here = _plans_here(meta[(scenario, repr(value))])
             for seed in args.seeds:
                 for policy in policies:
+                    if policy.noncausal and not here:
+                        continue  # the planning references run in the dynamic mode only
                     kw = env_kwargs_for(args, scenario, value, policy)
                     jobs.append(
                         Job(
@@ -912,6 +961,38 @@ class Plan:
     jobs: list[Job]
     meta: dict[tuple[str, str], dict[str, Any]]
     notes: list[str]
+    bound: bool = False
+    """Whether the report carries the clairvoyant bound rows (dynamic mode)."""
+
+
+def _planning(
+    args: Args, meta: dict[tuple[str, str], dict[str, Any]], notes: list[str]
+) -> tuple[bool, tuple[str, ...]]:
+    """Resolve ``--clairvoyant`` and ``--mpc``: whether the bound is reported, and the
+    planning schemes to add (``Clairvoyant``, ``MPC-H<h>``) beside ``args.schemes``."""
+    cells = [k for k, m in meta.items() if _plans_here(m)]
+    need = "cost_mode=dynamic, per-loop CPUs and time_control=closed_form"
+    explicit = [s for s in args.schemes if scheme_spec(s).noncausal]
+    if not cells and (args.clairvoyant or args.mpc or explicit):
+        what = "--clairvoyant" if args.clairvoyant else "--mpc" if args.mpc else explicit[0]
+        raise UsageError(
+            f"{what}: the sequential schemes (Clairvoyant, MPC) need {need}, and no compared "
+            "scenario/value has them"
+        )
+    bound = bool(cells) and (args.clairvoyant if args.clairvoyant is not None else True)
+    if cells and len(cells) < len(meta) and (bound or args.mpc or explicit):
+        where = f" {args.sweep.param}=" if args.sweep is not None else ""
+        skipped = [
+            spec + (where + v if where else "") for spec, v in meta if (spec, v) not in cells
+        ]
+        notes.append(
+            f"The planning references (Clairvoyant, its bound, MPC) need {need}: they "
+            "are not run on " + ", ".join(f"`{x}`" for x in skipped) + "."
+        )
+    horizons = args.mpc if args.mpc is not None else (DEFAULT_MPC if bound else ())
+    extra = ["Clairvoyant"] if bound else []
+    extra += [f"MPC-H{h}" for h in horizons]
+    return bound, tuple(dict.fromkeys(e for e in extra if e not in args.schemes))
 
 
 def prepare(args: Args) -> Plan:
@@ -926,6 +1007,12 @@ def prepare(args: Args) -> Plan:
     values = args.sweep.values if args.sweep is not None else ("",)
     config = build_config(args, policies, values)  # builds every Scenario: raises here
     meta = scenario_meta(args)
+    bound, planning = _planning(args, meta, notes)
+    if planning:  # after the named schemes, before the agents
+        n = len(args.schemes)
+        policies[n:n] = [scheme_spec(s) for s in planning]
+        config["policies"] = _jsonable(list(policies))
+    config["clairvoyant_bound"] = bound
     _check_agents(args, policies, notes)
     if args.sweep is not None and args.sweep.param == "cpu_hz":
         notes.append(
@@ -936,7 +1023,7 @@ def prepare(args: Args) -> Plan:
         notes.append(f"The reference `{args.reference}` is not among the policies: no gaps.")
     sha = config_hash(config)
     jobs = make_jobs(args, policies, sha, config["versions"]["sc3env"], meta)
-    return Plan(args, policies, config, sha, jobs, meta, notes)
+    return Plan(args, policies, config, sha, jobs, meta, notes, bound)
 
 
 def run(args: Args) -> Outcome:
@@ -963,6 +1050,8 @@ def run(args: Args) -> Outcome:
     elapsed = time.perf_counter() - t0
     results.sort(key=lambda r: r.index)
     rows = [r.row for r in results]
+    if plan.bound:
+        rows += bound_rows(results)
     full_config = {
         **plan.config,
         "config_sha256": plan.sha,
@@ -988,8 +1077,59 @@ def run(args: Args) -> Outcome:
     }
     outcome = Outcome(rows=rows, results=results, config=full_config, notes=plan.notes)
     outcome.meta = plan.meta
-    outcome.files = report.write_all(args, outcome)
+    outcome.files = report.write_all(args.report_spec(), outcome)
     return outcome
+
+
+def bound_rows(results: Sequence[JobResult]) -> list[dict[str, Any]]:
+    """One row of kind ``bound`` (policy :data:`BOUND_POLICY`) per ``Clairvoyant`` run: the
+    certified lower bound on that trace, which no policy's summed excess cost there is below.
+    Not a run: the columns that have no meaning for it are None (empty in the CSV, null in
+    the JSON); its LQR cost is the bound plus the run's floor. ``bound`` (a column of the
+    JSON only) holds the certificate: ``cap_can_pay`` (then the bound may be loose), the
+    plan's objective, the replayed cost and their relative gap to the bound."""
+    out = []
+    for r in results:
+        if r.bound is None:
+            continue
+        run_row, b = r.row, r.bound
+        replayed = float(run_row["summed_excess_cost"])
+        value = float(b["bound"])
+        row = {c: None for c in COLUMNS} | {
+            k: run_row[k]
+            for k in (
+                "scenario",
+                "param",
+                "value",
+                "seed",
+                "n_loops",
+                "steps",
+                "summed_lqr_floor",
+                "trace_sha",
+                "config_sha256",
+                "sc3env_version",
+                "cost_mode",
+                "scenario_name",
+            )
+        }
+        row |= {
+            "policy": BOUND_POLICY,
+            "kind": "bound",
+            "privileged": True,
+            "role": "oracle",
+            "noncausal": True,
+            "summed_excess_cost": value,
+            "summed_lqr_cost": value + float(run_row["summed_lqr_floor"]),
+            "bound_certified": not b["cap_can_pay"],
+            "bound": {
+                **b,
+                "replayed_excess_cost": replayed,
+                "replayed_gap_rel": (replayed - value) / max(abs(replayed), 1e-300),
+                "certified": not b["cap_can_pay"],
+            },
+        }
+        out.append(row)
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -999,12 +1139,12 @@ def main(argv: list[str] | None = None) -> int:
     outcome = run(args)
     if outcome.config.get("partial"):
         print(
-            f"interrupted: wrote the {len(outcome.rows)} finished of "
+            f"interrupted: wrote the {len(outcome.results)} finished of "
             f"{outcome.config['runs_planned']} runs, marked partial, to {args.out}",
             file=sys.stderr,
         )
         return EXIT_INTERRUPTED
-    print(f"wrote the comparison ({len(outcome.rows)} runs) to {args.out}")
+    print(f"wrote the comparison ({len(outcome.results)} runs) to {args.out}")
     print(f"report: {args.out / 'summary.md'}")
     return 0
 

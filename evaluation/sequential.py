@@ -11,8 +11,11 @@ Reported per policy: the mean over seeds of the summed excess cost per cycle wit
 t-interval, the paired gap to the myopic optimum (mean over seeds of
 ``100 (c - c_myopic) / c_myopic`` with its t-interval) and the share of the room between
 the myopic cost and the bound that the policy takes, ``(c_myopic - c) / (c_myopic - bound)``
-(pooled over seeds). Files: ``results.csv`` (one row per policy and seed), ``results.json``
-(rows, summary, configuration), ``summary.md`` and ``sequential.png``.
+(pooled over seeds, with the paired delta-method half-width ``share_ci`` of
+:func:`evaluation.report.share_of_room`, NaN where the room's own interval reaches 0; the
+same share as ``evaluate.py compare`` reports in the dynamic mode). Files:
+``results.csv`` (one row per policy and seed), ``results.json`` (rows, summary,
+configuration; strict JSON: NaN as null), ``summary.md`` and ``sequential.png``.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ from scipy import stats
 
 from baselines.schemes import JointOptimal
 from baselines.sequential import MPC, Clairvoyant
+from evaluation.report import dumps_json, share_of_room
 from evaluation.rollout import run_episode
 
 __all__ = ["BOUND", "CLAIRVOYANT", "MYOPIC", "mpc_name", "run", "summarize"]
@@ -66,7 +70,7 @@ def summarize(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
         b = np.array([bound[s] for s in seeds])
         mean, half = _t_interval(c)
         gap, gap_half = _t_interval(100.0 * (c - m) / m)
-        room = float((m - b).sum())
+        share, share_half = share_of_room(c, m, b)
         out.append(
             {
                 "policy": name,
@@ -75,7 +79,8 @@ def summarize(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
                 "cost_ci": half,
                 "gap_to_myopic_pct": gap,
                 "gap_ci_pct": gap_half,
-                "share_of_room": float((m - c).sum() / room) if room > 0 else math.nan,
+                "share_of_room": share,
+                "share_ci": share_half,
             }
         )
     return out
@@ -111,7 +116,9 @@ def _summary_md(
         lines.append(
             f"| {s['policy']} | {_fmt(s['cost'])} ± {_fmt(s['cost_ci'], 2)} | "
             f"{s['gap_to_myopic_pct']:+.2f}% ± {_fmt(s['gap_ci_pct'], 2)} | "
-            f"{_fmt(s['share_of_room'], 3)} |"
+            f"{_fmt(s['share_of_room'], 3)}"
+            + (f" ± {_fmt(s['share_ci'], 2)}" if math.isfinite(s["share_ci"]) else "")
+            + " |"
         )
     gaps = [r for r in rows if r["policy"] == CLAIRVOYANT]
     if gaps:
@@ -261,7 +268,7 @@ def run(
         for r in rows:
             fh.write(",".join("" if r.get(c) is None else str(r.get(c)) for c in columns) + "\n")
     (out / "results.json").write_text(
-        json.dumps({"config": config, "summary": summary, "rows": rows}, indent=1, default=str)
+        dumps_json({"config": config, "summary": summary, "rows": rows}, indent=1)
     )
     (out / "summary.md").write_text(_summary_md(scenario, seeds, summary, rows, config))
     _plot(out / "sequential.png", scenario, summary)

@@ -1,8 +1,8 @@
 """Time-varying channels of K loops (and of N envs), as pure vectorized processes.
 
-``shared/notes/model.md`` section 3. Each loop has two links, the UL (sensor -> computing
-center) and the DL (computing center -> actuator); the computing center sits at the origin.
-A link's linear power gain in a cycle is
+See ``docs/model.md`` ("Time-varying channels") and ``docs/channels.md``. Each loop has
+two links, the UL (sensor -> computing center) and the DL (computing center -> actuator);
+the computing center sits at the origin. A link's linear power gain in a cycle is
 
     g = 10^(-(PL(d) + S) / 10) |h|^2
 
@@ -26,6 +26,11 @@ Mobility (optional) moves each sensor and actuator in the annulus
 heading at exponential intervals of mean ``turn_interval_s``, reflected at the borders) or
 random waypoint (straight to a uniform point of the annulus, then a new one).
 
+Backends (``channel_model``): ``"gauss_markov"`` is all of the above; ``"tdl"`` keeps the
+path loss, shadowing and mobility here and takes ``h`` from Sionna's TR 38.901 TDL model
+(:mod:`sc3env.sionna_channel`, ``docs/channels.md``): the flat-fading tap sum, with Jakes'
+correlation ``J0(2 pi f_D d T)`` at every lag ``d``.
+
 Randomness is drawn in batches: :func:`draw_innovations` gives every cycle's normals and
 uniforms for one env at once, and :func:`simulate` turns them into gains for all the cycles,
 vectorized over envs, links and loops (the linear recursions loop over the cycles, exactly
@@ -46,6 +51,8 @@ import scipy.special
 from sc3env.link import SPEED_OF_LIGHT_M_PER_S, path_loss_db_paper, path_loss_db_uma
 
 __all__ = [
+    "CHANNEL_MODELS",
+    "TDL_PROFILES",
     "ChannelParams",
     "ChannelState",
     "TraceParts",
@@ -91,6 +98,13 @@ class ChannelParams:
     cell_radius_m: float = 1500.0
     min_distance_m: float = 20.0
     turn_interval_s: float = 5.0
+    channel_model: str = "gauss_markov"
+    """Small-scale fading backend: ``"gauss_markov"`` (the AR(1) process above) or ``"tdl"``
+    (Sionna's TR 38.901 TDL model, :mod:`sc3env.sionna_channel`; ``docs/channels.md``)."""
+    tdl_profile: str = "A"
+    """TR 38.901 TDL profile ``"A"`` .. ``"E"`` (``channel_model="tdl"``)."""
+    delay_spread_s: float = 100e-9
+    """RMS delay spread (s) the TDL profile's normalized tap delays are scaled by."""
 
     def __post_init__(self) -> None:
         for name in ("carrier_hz", "cycle_s"):
@@ -119,12 +133,13 @@ class ChannelParams:
             )
         if not (isinstance(self.block_cycles, int | np.integer) and self.block_cycles >= 1):
             raise ValueError(f"block_cycles must be an integer >= 1, got {self.block_cycles!r}")
+        _check_backend(self)
 
     @classmethod
     def from_scenario(cls, scenario: object) -> ChannelParams:
         """The channel of a :class:`~sc3env.scenario.Scenario`."""
         s = scenario
-        return cls(
+        fields: dict[str, Any] = dict(
             carrier_hz=s.loop_array("carrier_hz"),
             distance_m=np.stack([s.loop_array("distance_ul_m"), s.loop_array("distance_dl_m")]),
             cycle_s=s.loop_array("cycle_s"),
@@ -141,6 +156,8 @@ class ChannelParams:
             min_distance_m=float(s.min_distance_m),
             turn_interval_s=float(s.turn_interval_s),
         )
+        fields.update(_backend_fields(s))  # the TDL profile sets the fading law and K
+        return cls(**fields)
 
     # -- derived (properties, so that nothing goes stale) ---------------------------------
     @cached_property
@@ -191,7 +208,8 @@ class ChannelParams:
     def innovation_sizes(self) -> tuple[int, int]:
         """Normals and uniforms drawn per cycle per env."""
         lk = self.n_fading_links * self.n_loops
-        normals = (2 * lk if self.fading != "none" else 0) + (lk if self.shadowing_varies else 0)
+        gm = self.fading != "none" and self.channel_model == "gauss_markov"  # TDL: own stream
+        normals = (2 * lk if gm else 0) + (lk if self.shadowing_varies else 0)
         uniforms = 4 * self.n_loops if self.mobility != "none" else 0
         return normals, uniforms
 
@@ -199,6 +217,57 @@ class ChannelParams:
     def static_path_loss_db(self) -> np.ndarray:
         """Path loss at the initial distances (dB), (2, K)."""
         return path_loss_db(self.path_loss_model, self.carrier_hz, self.distance_m)
+
+
+CHANNEL_MODELS = ("gauss_markov", "tdl")
+TDL_PROFILES = ("A", "B", "C", "D", "E")
+DELAY_SPREAD_RANGE_S = (1e-9, 10e-6)
+"""TDL delay spreads accepted: TR 38.901 Table 7.7.3-1 spans 10 ns (very short) to 1000 ns
+(very long); 1 ns .. 10 us leaves room either side."""
+
+
+def _check_backend(p: ChannelParams) -> None:
+    """Validate the small-scale backend's fields (ValueError naming the field)."""
+    if p.channel_model not in CHANNEL_MODELS:
+        raise ValueError(
+            f"channel_model must be one of {list(CHANNEL_MODELS)}, got {p.channel_model!r}"
+        )
+    if p.tdl_profile not in TDL_PROFILES:
+        raise ValueError(f"tdl_profile must be one of {list(TDL_PROFILES)}, got {p.tdl_profile!r}")
+    lo, hi = DELAY_SPREAD_RANGE_S
+    ds = p.delay_spread_s
+    ok = isinstance(ds, int | float | np.integer | np.floating) and not isinstance(ds, bool)
+    if not (ok and math.isfinite(ds) and lo <= ds <= hi):
+        raise ValueError(f"delay_spread_s must be a number in [{lo:g}, {hi:g}] s, got {ds!r}")
+    if p.channel_model == "tdl":
+        if p.fading == "none":
+            raise ValueError(
+                "fading must be 'rayleigh' or 'rician' with channel_model='tdl' (the TDL "
+                "backend is small-scale fading; its profile sets the law), got 'none'"
+            )
+        if p.block_cycles != 1:
+            raise ValueError(
+                f"fading_block_cycles must be 1 with channel_model='tdl', got {p.block_cycles!r}"
+            )
+
+
+def _backend_fields(s: Any) -> dict[str, Any]:
+    """The backend's ChannelParams fields of a scenario. With ``"tdl"`` the profile sets the
+    small-scale law: Rayleigh (A-C) or Rician with the tap sum's K factor (D, E)."""
+    model = getattr(s, "channel_model", "gauss_markov")
+    out: dict[str, Any] = {"channel_model": model}
+    if model != "tdl":
+        return out
+    from sc3env.sionna_channel import tdl_profile  # lazily: needs the sionna extra
+
+    out.update(tdl_profile=s.tdl_profile, delay_spread_s=float(s.delay_spread_s))
+    if s.fading == "none" or int(s.fading_block_cycles) != 1:
+        return out  # ChannelParams' validation says what is wrong
+    prof = tdl_profile(s.tdl_profile, float(s.delay_spread_s))
+    out["fading"] = "rician" if prof.los else "rayleigh"
+    if prof.los:
+        out["rician_k_db"] = 10.0 * math.log10(prof.rician_k)
+    return out
 
 
 def path_loss_db(model: str, carrier_hz: np.ndarray, distance_m: np.ndarray) -> np.ndarray:
@@ -436,7 +505,7 @@ class TraceParts:
     ``large``: linear large-scale gain (path loss and shadowing), ``(C,) + B + (2, K)`` (a
     read-only broadcast view when it does not vary);
     ``fading``: the diffuse gain ``x``, ``(C,) + B + (L, K)`` (``None`` without fading);
-    ``los_phase``: ``B + (L, K)``.
+    ``los_phase``: ``B + (L, K)`` (TDL LoS profiles: per cycle, ``(C,) + B + (L, K)``).
     """
 
     large: np.ndarray
@@ -451,10 +520,17 @@ def simulate(
     uniforms: np.ndarray,
     *,
     parts: bool = False,
+    fading_trace: np.ndarray | None = None,
+    los_phase_trace: np.ndarray | None = None,
 ) -> tuple[ChannelState, np.ndarray] | tuple[ChannelState, np.ndarray, TraceParts]:
     """Advance ``C = normals.shape[0]`` cycles; returns the final state and the power gains
     of the ``C`` new cycles, ``(C,) + B + (2, K)`` (axis -2: UL, DL), and with
     ``parts=True`` also their :class:`TraceParts` (the gains are the same bits either way).
+
+    ``channel_model="tdl"``: the small-scale fading is given, not simulated here:
+    ``fading_trace`` (the diffuse gain ``x`` of the ``C`` cycles, ``(C,) + B + (L, K)``) and,
+    for a LoS profile, ``los_phase_trace`` (same shape; the LoS phase moves with its
+    Doppler), from :class:`sc3env.sionna_channel.TDLFading`.
 
     ``normals``/``uniforms`` are ``(C,) + B + (n,)`` (:func:`draw_innovations`, stacked on
     axis 1 for a batch). Cycle ``t`` of the result is the state after ``t + 1`` updates, the
@@ -466,8 +542,16 @@ def simulate(
     lk = nl * k
     col = 0
     fading = state.fading
-    fading_trace = None
-    if params.fading != "none":
+    los_phase = state.los_phase
+    if params.channel_model != "gauss_markov":
+        if fading_trace is None or fading_trace.shape != (c, *state.fading.shape):
+            raise ValueError(f"channel_model={params.channel_model!r} needs its fading_trace")
+        fading = fading_trace[-1]
+        if los_phase_trace is not None:
+            los_phase = los_phase_trace
+    elif fading_trace is not None or los_phase_trace is not None:
+        raise ValueError("fading_trace / los_phase_trace are for channel_model='tdl' only")
+    elif params.fading != "none":
         # Consecutive normal pairs are (re, im) of the CN(0, 1) innovation.
         w = normals[..., : 2 * lk]
         if w.strides[-1] != w.itemsize:
@@ -511,14 +595,13 @@ def simulate(
         pl = params.static_path_loss_db
         position = state.position_m
     shape = (c, *batch, 2, k)
-    gains = _gain(params, pl, shadow_trace, fading_trace, state.los_phase, shape)
-    new_state = ChannelState(
-        fading, state.los_phase, shadow, position, heading, waypoint, state.cycle + c
-    )
+    gains = _gain(params, pl, shadow_trace, fading_trace, los_phase, shape)
+    los_last = los_phase if los_phase_trace is None else los_phase_trace[-1]
+    new_state = ChannelState(fading, los_last, shadow, position, heading, waypoint, state.cycle + c)
     if not parts:
         return new_state, gains
     large = np.broadcast_to(_large(pl, shadow_trace), shape)  # a view: often static
-    return new_state, gains, TraceParts(large, fading_trace, state.los_phase)
+    return new_state, gains, TraceParts(large, fading_trace, los_phase)
 
 
 def _large(pl_db: np.ndarray, shadow_db: np.ndarray) -> np.ndarray:

@@ -1,7 +1,7 @@
 """The control side of an SC³ loop: Riccati pair, entropy power, the LQR cost bound.
 
-Everything here follows the paper's Section II (eqs. (9)-(11)) with the typos fixed as in
-``shared/notes/model.md`` section 1:
+Everything here follows the paper's Section II (eqs. (9)-(11)) with the typos fixed
+(``docs/model.md``, "One loop"):
 
 * Riccati pair (eq. (11), read as)  ``M = S B (R + B^T S B)^+ B^T S``,
   ``S = Q + A^T (S - M) A``.

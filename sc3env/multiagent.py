@@ -41,6 +41,7 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 import sc3env  # noqa: F401  (registers the env id)
+from sc3env import ENV_ID
 from sc3env.action import action_slices
 from sc3env.env import STATIC_FEATURES
 
@@ -56,7 +57,6 @@ __all__ = [
     "split_observation",
 ]
 
-ENV_ID = "sc3env/MultiLoop-v0"
 REWARD_MODES = ("shared", "own")
 SUMMARY_FEATURES = (
     "log2(K) / 10",

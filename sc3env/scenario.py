@@ -4,7 +4,7 @@ A :class:`Scenario` holds the loops (each a :class:`~sc3env.config.LoopConfig` w
 plant numbers, cycle, ``rho``, ``alpha``, powers and distances) and the cell: its total
 bandwidth, the computing center's CPU (per loop or a shared pool), the channel model
 (path loss, shadowing, small-scale fading, duplexing, mobility), the episode horizon, the
-cost model and the observation options (``shared/notes/model.md`` sections 2-4).
+cost model and the observation options (``docs/model.md``).
 
 Scenarios come from named presets (:data:`PRESETS`: ``paper``, ``default``, ``dense``),
 from TOML or YAML files, or are built directly; :meth:`Scenario.load` accepts all three and
@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from sc3env.channel import CHANNEL_MODELS, DELAY_SPREAD_RANGE_S, TDL_PROFILES
 from sc3env.config import LoopConfig
 from sc3env.control import Plant
 
@@ -42,16 +43,16 @@ __all__ = [
 ]
 
 COST_MODES: dict[str, str] = {
-    "stationary": "sc3env.env:StationaryCost",
-    "dynamic": "sc3env.env:DynamicCost",
-    "simulated": "sc3env.plant_sim:SimulatedCostModel",
+    "stationary": "sc3env.costs:StationaryCost",
+    "dynamic": "sc3env.costs:DynamicCost",
+    "simulated": "sc3env.plant_sim.cost:SimulatedCostModel",
 }
 """Cost models by name -> ``"module:Class"`` entry point (resolved lazily by the env).
 
-``simulated`` runs a real quantized control loop per loop (``sc3env/plant_sim.py``): the
+``simulated`` runs a real quantized control loop per loop (``sc3env/plant_sim/``): the
 measured cost of a linear plant with an actual code of at most ``D`` bits per cycle. A new
 model is one line, ``register_cost_mode(name, "module:Class")`` or an entry here; the class
-follows :class:`sc3env.env.CostModel`."""
+follows :class:`sc3env.costs.CostModel`."""
 
 PATH_LOSS_MODELS = ("paper", "uma")
 FADING_MODELS = ("none", "rayleigh", "rician")
@@ -114,7 +115,7 @@ def _choice(name: str, value: Any, allowed: Sequence[str]) -> None:
 
 @dataclass(frozen=True)
 class Scenario:
-    """K SC³ loops sharing one cell (``shared/notes/model.md`` sections 2-3).
+    """K SC³ loops sharing one cell (``docs/model.md``, "Several loops in a cell").
 
     Loops keep their own plant numbers, cycle ``T_k``, ``rho_k``, ``alpha_k``, powers and
     distances; they share the cell's ``bandwidth_hz`` (``sum_k B_u,k + B_d,k <= B_max``) and,
@@ -149,6 +150,15 @@ class Scenario:
     UL's small-scale fading and shadowing; path loss still from each link's distance)."""
     fading_block_cycles: int = 1
     """Small-scale fading is held for this many cycles (block fading); 1 = per cycle."""
+    channel_model: str = "gauss_markov"
+    """Small-scale fading backend: ``"gauss_markov"`` (AR(1) with the one-lag Jakes
+    coefficient, ``fading`` and ``rician_k_db`` as above) or ``"tdl"`` (Sionna's TR 38.901
+    TDL model, the ``sionna`` extra; Jakes' correlation at every lag; the profile sets the
+    law: A-C Rayleigh, D/E Rician with the profile's K; ``docs/channels.md``)."""
+    tdl_profile: str = "A"
+    """TR 38.901 TDL delay profile, ``"A"`` .. ``"E"`` (``channel_model="tdl"``)."""
+    delay_spread_s: float = 100e-9
+    """RMS delay spread of the TDL profile (s); TR 38.901's "nominal" is 100 ns."""
     mobility: bool = False
     """Whether sensors and actuators move (changing distances and shadowing)."""
     mobility_model: str = "random_direction"
@@ -203,6 +213,19 @@ class Scenario:
         _number("speed_m_per_s", self.speed_m_per_s, 0.0, 150.0)
         _choice("duplex", self.duplex, DUPLEX_MODES)
         _integer("fading_block_cycles", self.fading_block_cycles, 1, 1_000_000)
+        _choice("channel_model", self.channel_model, CHANNEL_MODELS)
+        _choice("tdl_profile", self.tdl_profile, TDL_PROFILES)
+        _number("delay_spread_s", self.delay_spread_s, *DELAY_SPREAD_RANGE_S)
+        if self.channel_model == "tdl" and self.fading == "none":
+            raise ValueError(
+                "fading must be 'rayleigh' or 'rician' with channel_model='tdl' (its profile "
+                "sets the small-scale law), got 'none'"
+            )
+        if self.channel_model == "tdl" and self.fading_block_cycles != 1:
+            raise ValueError(
+                "fading_block_cycles must be 1 with channel_model='tdl', "
+                f"got {self.fading_block_cycles!r}"
+            )
         if not isinstance(self.mobility, bool | np.bool_):
             raise ValueError(f"mobility must be True or False, got {self.mobility!r}")
         _choice("mobility_model", self.mobility_model, MOBILITY_MODELS)

@@ -22,18 +22,12 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from sc3env import env as _env_module
 from sc3env.config import LoopConfig
-from sc3env.env import (
-    _action_to_allocation,
-    _allocation_to_action,
-    _check_action,
-    _Core,
-    _core_for_options,
-    _scenario_from_kwargs,
-    gain_center_db,
-    render_ansi,
-    render_rgb,
-)
+from sc3env.core import SimCore, check_action
+from sc3env.env import scenario_from_kwargs
+from sc3env.observation import gain_center_db
+from sc3env.render import render_ansi, render_rgb
 from sc3env.scenario import Scenario
 
 __all__ = ["MultiLoopVectorEnv"]
@@ -76,12 +70,14 @@ class MultiLoopVectorEnv(VectorEnv):
             overrides["horizon"] = max_episode_steps
         self.num_envs = num_envs
         self.render_mode = render_mode
-        self._base_scenario = _scenario_from_kwargs(
+        self._base_scenario = scenario_from_kwargs(
             scenario, n_loops, cost_mode, time_control, overrides
         )
         self.gain_center_db = gain_center_db(self._base_scenario)
         self._batch = (num_envs,)
-        self._core = _Core(self._base_scenario, self._batch, self.gain_center_db)
+        self._core = SimCore(
+            self._base_scenario, self._batch, self.gain_center_db, _env_module.MAX_CHUNK_CYCLES
+        )
         k = self._core.k
         self.single_action_space = spaces.Box(
             -1.0, 1.0, self._core.action_shape[1:], dtype=np.float32
@@ -121,7 +117,7 @@ class MultiLoopVectorEnv(VectorEnv):
         return self._core.csi_statistics()
 
     def action_to_allocation(self, action: np.ndarray) -> dict[str, np.ndarray]:
-        return _action_to_allocation(self._core, action)
+        return self._core.action_to_allocation(action)
 
     def allocation_to_action(
         self,
@@ -131,8 +127,8 @@ class MultiLoopVectorEnv(VectorEnv):
         cpu_hz: np.ndarray | None = None,
         time_fractions: np.ndarray | None = None,
     ) -> np.ndarray:
-        return _allocation_to_action(
-            self._core, bandwidth_ul_hz, bandwidth_dl_hz, cpu_hz, time_fractions
+        return self._core.allocation_to_action(
+            bandwidth_ul_hz, bandwidth_dl_hz, cpu_hz, time_fractions
         )
 
     # -- API -----------------------------------------------------------------------------
@@ -157,9 +153,7 @@ class MultiLoopVectorEnv(VectorEnv):
             for i, s in enumerate(seeds):
                 if s is not None:
                     self._env_rngs[i] = seeding.np_random(s)[0]
-        self._core = _core_for_options(
-            self._core, self._base_scenario, options, self._batch, self.gain_center_db
-        )
+        self._core = self._core.for_options(self._base_scenario, options)
         self._needs_reset = False
         return self._core.begin(self._env_rngs), {}
 
@@ -168,13 +162,11 @@ class MultiLoopVectorEnv(VectorEnv):
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         if self._env_rngs is None:
             raise RuntimeError("call reset() before step()")
-        a = _check_action(actions, self._core.action_shape)
+        a = check_action(actions, self._core.action_shape)
         if self._needs_reset:
             # NEXT_STEP autoreset: every sub-env truncated on the last step (shared horizon).
             self._needs_reset = False
-            self._core = _core_for_options(
-                self._core, self._base_scenario, None, self._batch, self.gain_center_db
-            )
+            self._core = self._core.for_options(self._base_scenario, None)
             obs = self._core.begin(self._env_rngs)
             zeros = np.zeros(self.num_envs)
             false = np.zeros(self.num_envs, dtype=bool)

@@ -15,11 +15,11 @@ from baselines import causal
 from baselines.causal import CertaintyEquivalent, ConditionalLaw, Predictive, Stochastic
 from baselines.coupling import dp_couple
 from baselines.schemes import SCHEMES, JointOptimal
+from sc3env import ENV_ID
 from sc3env.cycle import optimal_times
 from sc3env.env import LoopConstants, StationaryCost
 from sc3env.link import rate_bps
 
-ENV_ID = "sc3env/MultiLoop-v0"
 CAUSAL = (CertaintyEquivalent, Predictive, Stochastic)
 
 

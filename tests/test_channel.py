@@ -239,3 +239,29 @@ def test_ar1_lfilter_equals_the_loop_bitwise(shape: tuple, complex_drive: bool) 
     else:
         ref = ch._ar1_loop(x0, np.broadcast_to(coef, x0.shape), drive.copy())
     np.testing.assert_array_equal(fast, ref)
+
+
+def test_tdl_backend_takes_its_fading_trace_and_draws_no_gauss_markov_normals() -> None:
+    """channel_model="tdl" (no Sionna needed here): simulate uses the given diffuse gains,
+    ``g = L |x|^2``, and the channel stream draws only the large scale's randomness."""
+    p = _params(fading="rayleigh", channel_model="tdl", shadowing_std_db=4.0)
+    gm = _params(fading="rayleigh", shadowing_std_db=4.0)
+    assert p.innovation_sizes == (0, 0) and gm.innovation_sizes == (12, 0)
+    state = _batch_init(p, 2)
+    rng = np.random.default_rng(3)
+    x = (rng.standard_normal((5, 2, 2, 3)) + 1j * rng.standard_normal((5, 2, 2, 3))) / 2**0.5
+    new, gains, parts = ch.simulate(
+        p, state, np.empty((5, 2, 0)), np.empty((5, 2, 0)), parts=True, fading_trace=x
+    )
+    np.testing.assert_array_equal(gains, parts.large * np.abs(x) ** 2)
+    assert np.array_equal(new.fading, x[-1]) and new.cycle == 5
+    with pytest.raises(ValueError, match="fading_trace"):
+        ch.simulate(p, state, np.empty((5, 2, 0)), np.empty((5, 2, 0)))
+    for kw, field in (
+        ({"channel_model": "ar1"}, "channel_model"),
+        ({"channel_model": "tdl", "tdl_profile": "Z"}, "tdl_profile"),
+        ({"channel_model": "tdl", "delay_spread_s": 1.0}, "delay_spread_s"),
+        ({"channel_model": "tdl", "fading": "none"}, "fading"),
+    ):
+        with pytest.raises(ValueError, match=field):
+            _params(**{"fading": "rayleigh", **kw})

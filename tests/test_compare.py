@@ -23,6 +23,7 @@ FILES = (
     "summary.md",
     "config.json",
     "per_cycle.npz",
+    "summary.csv",
     "cost_by_scheme_default.png",
     "cdf_cost_default.png",
     "allocation_default.png",
@@ -31,7 +32,8 @@ NUMERIC = [
     c
     for c in COLUMNS
     if c not in ("policy", "kind", "scenario", "param", "value", "trace_sha", "config_sha256")
-    and c not in ("sc3env_version", "cost_mode", "scenario_name")
+    and c not in ("sc3env_version", "cost_mode", "scenario_name", "role")
+    and c != "bound_certified"
 ]
 
 
@@ -209,21 +211,6 @@ def test_parse_args():
 def test_no_agents_is_fine_and_bad_agent_path_fails(tmp_path):
     with pytest.raises(FileNotFoundError):
         compare.run(small_args(tmp_path, agents=(tmp_path / "missing",)))
-
-
-def test_ray_backend_local_mode(first, tmp_path):
-    """Ray is optional (the ``ray`` extra): runs only where it is installed."""
-    pytest.importorskip("ray")
-    import ray
-
-    _, out = first
-    try:
-        compare.run(small_args(tmp_path, backend="ray", workers=2, plots=False))
-    finally:
-        ray.shutdown()
-    assert deterministic_part(read_csv(out / "results.csv")) == deterministic_part(
-        read_csv(tmp_path / "results.csv")
-    )
 
 
 def _tiny_agent(folder: Path, env_kwargs: dict) -> Path:

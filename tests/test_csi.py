@@ -11,10 +11,9 @@ import numpy as np
 import pytest
 
 import sc3env
+from sc3env import ENV_ID
 from sc3env import channel as ch
 from sc3env.env import GAIN_SPAN_DB, MAX_CSI_DELAY
-
-ENV_ID = "sc3env/MultiLoop-v0"
 
 CSI_SETTINGS = [
     {},

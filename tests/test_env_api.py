@@ -12,15 +12,13 @@ from gymnasium.utils.env_checker import check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import sc3env
-from sc3env import LoopConfig, optimal_allocation_for_bandwidth
+from sc3env import ENV_ID, LoopConfig, optimal_allocation_for_bandwidth
 from sc3env.action import action_to_allocation
 from sc3env.control import dynamic_entropy_step, excess_cost
 from sc3env.cycle import cycle_bits, optimal_times
 from sc3env.env import INFO_KEYS, CostModel, StationaryCost
 from sc3env.link import rate_bps
 from sc3env.scenario import COST_MODES, register_cost_mode
-
-ENV_ID = "sc3env/MultiLoop-v0"
 
 
 def _checked(**kw) -> None:
@@ -428,13 +426,3 @@ def test_copies_step_like_the_original(kw: dict) -> None:
             for key in info:
                 np.testing.assert_array_equal(info_c[key], info[key], err_msg=key)
     assert env.cycle == copies[0].cycle == copies[1].cycle == 12
-
-
-@pytest.mark.parametrize("n", [1, 2, 4, 7, 8, 9, 16, 17, 100, 129, 300])
-def test_python_sum_is_numpys_pairwise_sum(n: int) -> None:
-    from sc3env.env import _np_sum, _np_sum_agrees
-
-    assert _np_sum_agrees(n)
-    x = np.random.default_rng(n).standard_normal((20, n)) * 1e3
-    for row, ref in zip(x, np.add.reduce(x, axis=-1), strict=True):
-        assert _np_sum(row.tolist()) == ref

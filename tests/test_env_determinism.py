@@ -7,8 +7,7 @@ import numpy as np
 import pytest
 
 import sc3env  # noqa: F401
-
-ENV_ID = "sc3env/MultiLoop-v0"
+from sc3env import ENV_ID
 
 
 def _rollout(env: gym.Env, seed: int, actions: np.ndarray) -> dict[str, list]:

@@ -7,9 +7,8 @@ import numpy as np
 import pytest
 
 import sc3env  # noqa: F401
+from sc3env import ENV_ID
 from sc3env.env import INFO_KEYS
-
-ENV_ID = "sc3env/MultiLoop-v0"
 
 CONFIGS = [
     {},

@@ -16,7 +16,7 @@ from scipy import stats
 import sc3env  # noqa: F401  (registers the env)
 from evaluation import compare, report
 from evaluation.compare import Args
-from sc3env import LoopConfig, Plant
+from sc3env import ENV_ID, LoopConfig, Plant
 from sc3env.action import action_to_allocation, as_action_array
 from sc3env.scenario import Scenario, ScenarioWarning, load_plant
 
@@ -54,12 +54,12 @@ def test_out_of_range_and_bool_fields_are_refused(field, value):
     with pytest.raises(ValueError, match=field):
         LoopConfig.paper(**{field: value})
     with pytest.raises(ValueError, match=field):
-        gym.make("sc3env/MultiLoop-v0", **{field: value})
+        gym.make(ENV_ID, **{field: value})
 
 
 def test_extreme_but_accepted_values_give_finite_times():
     """At the edges of the accepted ranges path gains and the env's outputs stay finite."""
-    env = gym.make("sc3env/MultiLoop-v0", distance_ul_m=1e8, carrier_hz=1e12, render_mode="ansi")
+    env = gym.make(ENV_ID, distance_ul_m=1e8, carrier_hz=1e12, render_mode="ansi")
     env.reset(seed=0)
     _, reward, *_, info = env.step(env.action_space.sample())
     assert math.isfinite(reward)
@@ -73,7 +73,7 @@ def test_numpy_scalars_are_numbers():
     assert type(loop.rho) is float and loop.rho == pytest.approx(0.02, rel=1e-7)
     assert type(loop.n_state) is int and loop.n_state == 10
     json.dumps(loop.to_dict())  # numpy scalars would not serialize
-    env = gym.make("sc3env/MultiLoop-v0", rho=np.float32(0.005))
+    env = gym.make(ENV_ID, rho=np.float32(0.005))
     assert all(lp.rho == pytest.approx(0.005, rel=1e-6) for lp in env.unwrapped.loops)
 
 
@@ -122,7 +122,7 @@ def test_yaml_reads_exponents_as_numbers(tmp_path):
 def test_name_override_works_everywhere():
     assert Scenario.load("default", name="x").name == "x"
     assert Scenario.from_name("paper", name="y").name == "y"
-    env = gym.make("sc3env/MultiLoop-v0", scenario="default", name="x")
+    env = gym.make(ENV_ID, scenario="default", name="x")
     assert env.unwrapped.scenario.name == "x"
     assert Scenario.load(EXAMPLES / "factory.toml", name="z").name == "z"
 
@@ -154,7 +154,7 @@ def test_example_files_load_without_warnings():
     assert toml.loops[:2] == yaml.loops[:2]
     assert toml.bandwidth_hz == yaml.bandwidth_hz == 300e3
     for s in scenarios.values():
-        env = gym.make("sc3env/MultiLoop-v0", scenario=s)
+        env = gym.make(ENV_ID, scenario=s)
         env.reset(seed=0)
         assert math.isfinite(env.step(env.action_space.sample())[1])
 
@@ -386,8 +386,6 @@ def test_plots_are_named_by_the_scenario_name_and_show_a_shared_cpu(tmp_path, mo
 def test_env_step_refuses_non_real_actions(bad: object) -> None:
     """The env's own step (single and vector) refuses complex, numeric-string, dict, None and
     boolean actions with ValueError instead of silently casting them."""
-    from sc3env import ENV_ID
-
     env = gym.make(ENV_ID).unwrapped
     env.reset(seed=0)
     with pytest.raises(ValueError, match="action"):

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize, minimize_scalar
 
-from baselines.joint import JointProblem, _evaluate, solve_joint
+from baselines.joint import JointProblem, solve_joint
+from baselines.joint_newton import _evaluate
 from baselines.p3 import solve_p3
 from sc3env import LoopConfig
 from sc3env.link import rate_bps
@@ -332,7 +333,7 @@ def test_invalid_problem_raises() -> None:
 def test_bandwidth_for_task_bits_meets_target_exactly() -> None:
     """The 2-D Newton requirement against its definition (the (P3) value at W equals the
     target, and 1e-6 less bandwidth misses it) and against the nested bracketing solve."""
-    from baselines.joint import _LN2, _bandwidth_nested, bandwidth_for_task_bits
+    from baselines.requirement import _LN2, _bandwidth_nested, bandwidth_for_task_bits
 
     rng = np.random.default_rng(7)
     n = 3000
@@ -357,7 +358,8 @@ def test_bandwidth_for_task_bits_meets_target_exactly() -> None:
 def test_bandwidth_newton_equals_general_newton() -> None:
     """The closed-form 2x2 Newton path (per-loop CPU) and the general batched-linear-algebra
     path reach the same optimum and price from the same start."""
-    from baselines.joint import _newton, _newton_bandwidth, _start_point
+    from baselines.joint_newton import _newton, _newton_bandwidth
+    from baselines.served_sets import _start_point
 
     rng = np.random.default_rng(11)
     for _ in range(20):

@@ -10,6 +10,7 @@ import pytest
 from pettingzoo.test import api_test, parallel_api_test, parallel_seed_test, seed_test
 from pettingzoo.utils import parallel_to_aec
 
+from sc3env import ENV_ID
 from sc3env.env import STATIC_FEATURES
 from sc3env.multiagent import (
     SUMMARY_FEATURES,
@@ -39,7 +40,7 @@ def test_pettingzoo_api_and_seed_tests_pass_without_warnings(kwargs):
 @pytest.mark.parametrize("kwargs", CONFIGS)
 def test_joint_action_reproduces_single_env_bit_for_bit(kwargs):
     penv = parallel_env(horizon=25, **kwargs)
-    env = gym.make("sc3env/MultiLoop-v0", horizon=25, **kwargs)
+    env = gym.make(ENV_ID, horizon=25, **kwargs)
     obs_d, _ = penv.reset(seed=11)
     obs, _ = env.reset(seed=11)
     rng = np.random.default_rng(0)
@@ -115,7 +116,7 @@ def test_cell_summary_values_and_independence_of_agent():
 
 def test_same_seed_same_channels_as_single_env():
     penv = parallel_env(n_loops=6)
-    env = gym.make("sc3env/MultiLoop-v0", n_loops=6)
+    env = gym.make(ENV_ID, n_loops=6)
     penv.reset(seed=123)
     env.reset(seed=123)
     np.testing.assert_array_equal(penv.unwrapped_env.current_gain_ul, env.unwrapped.current_gain_ul)
@@ -170,7 +171,7 @@ def test_appended_per_loop_blocks_are_picked_up():
         pytest.skip("this env has no CSI age block")
     kw = {"n_loops": 3, "csi_delay": 1, "csi_age_feature": True, "horizon": 6}
     penv = parallel_env(**kw)
-    env = gym.make("sc3env/MultiLoop-v0", **kw)
+    env = gym.make(ENV_ID, **kw)
     obs_d, _ = penv.reset(seed=1)
     obs, _ = env.reset(seed=1)
     assert penv.n_features == env.observation_space.shape[0] // 3 > 2 + len(STATIC_FEATURES)

@@ -19,8 +19,6 @@ from sc3env.config import LoopConfig
 from sc3env.control import Plant, lqr_cost_bound, riccati_pair
 from sc3env.plant_sim import (
     SimulatedCost,
-    _encode_entropy,
-    _encode_fixed,
     diagonal_plant,
     isotropic_plant,
     plant_from_loop,
@@ -28,6 +26,7 @@ from sc3env.plant_sim import (
     resolve_code,
     scalar_plant,
 )
+from sc3env.plant_sim.codes import encode_entropy, encode_fixed
 
 ENTROPY_AND_FIXED = ("ecsq", "ecdq", "fixed")
 
@@ -162,7 +161,7 @@ def test_encoders_on_gaussian_data_match_their_model() -> None:
     y = rng.standard_normal(lam.shape) * np.sqrt(lam)
     budget = np.full(4000, 50.0)
     for dither in (False, True):
-        yq, post, bits = _encode_entropy(
+        yq, post, bits = encode_entropy(
             y,
             lam,
             budget,
@@ -181,7 +180,7 @@ def test_encoders_on_gaussian_data_match_their_model() -> None:
         # 2.5 bits per component, 20 components: within 4 dB of D(R) = 2^(-2R) lam (the
         # scalar quantizer's 1.53 dB plus the hard-budget overheads, about 2.5 + sd(L) bits).
         assert 10 * math.log10(mse / (lam[0, 0] * 2.0 ** (-5.0))) < 4.0
-    yq, post, bits = _encode_fixed(y, lam, budget)
+    yq, post, bits = encode_fixed(y, lam, budget)
     assert np.all(bits == 50.0)
     assert np.mean((y - yq) ** 2) < np.mean(post)  # zooming over-states overload cells
 
@@ -327,7 +326,7 @@ def test_env_cost_mode_seam() -> None:
     pytest.importorskip("sc3env.env")
     from sc3env.scenario import register_cost_mode
 
-    register_cost_mode("simulated", "sc3env.plant_sim:SimulatedCostModel")
+    register_cost_mode("simulated", "sc3env.plant_sim.cost:SimulatedCostModel")
     venv = gym.make_vec(
         "sc3env/MultiLoop-v0",
         num_envs=2,
@@ -348,6 +347,42 @@ def test_env_cost_mode_seam() -> None:
         env.reset(seed=seed)
         for a, r in zip(actions, rewards, strict=True):
             assert env.step(a[i])[1] == pytest.approx(r[i], rel=1e-12, abs=1e-12)
+
+
+def test_simulated_cost_model_is_an_ordinary_cost_model() -> None:
+    """``SimulatedCostModel`` is a module-level :class:`CostModel` subclass that
+    ``resolve_cost_model("simulated")`` returns (no lazy class, no patched names), the old
+    entry point resolves to the same class, and an env holding it pickles and deep-copies."""
+    import copy
+    import pickle
+
+    import sc3env.plant_sim as plant_sim
+    from sc3env.costs import CostModel, resolve_cost_model
+    from sc3env.plant_sim import cost as cost_module
+    from sc3env.scenario import COST_MODES
+
+    cls = resolve_cost_model("simulated")
+    assert cls is cost_module.SimulatedCostModel is plant_sim.SimulatedCostModel
+    assert isinstance(cls, type) and issubclass(cls, CostModel) and cls is not CostModel
+    assert (cls.__module__, cls.__qualname__) == ("sc3env.plant_sim.cost", "SimulatedCostModel")
+    assert "SimulatedCostModel" in vars(cost_module)
+    assert not hasattr(plant_sim, "__getattr__") and not hasattr(cost_module, "__getattr__")
+    assert COST_MODES["simulated"] == "sc3env.plant_sim.cost:SimulatedCostModel"
+    assert pickle.loads(pickle.dumps(cls)) is cls
+
+    from sc3env.env import MultiLoopEnv
+
+    env = MultiLoopEnv(n_loops=2, cost_mode="simulated")
+    env.reset(seed=5)
+    action = np.zeros(env.action_space.shape, dtype=np.float32)
+    env.step(action)
+    twins = [pickle.loads(pickle.dumps(env)), copy.deepcopy(env)]
+    ref = env.step(action)
+    for twin in twins:
+        out = twin.step(action)
+        np.testing.assert_array_equal(out[0], ref[0])
+        assert out[1] == ref[1]
+        np.testing.assert_array_equal(out[4]["sim_cost"], ref[4]["sim_cost"])
 
 
 # ---------------------------------------------------------------------------------------------

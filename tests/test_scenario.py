@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 import sc3env  # noqa: F401  (registers the env)
+from sc3env import ENV_ID
 from sc3env.config import LoopConfig
 from sc3env.scenario import (
     COST_MODES,
@@ -177,7 +178,7 @@ def test_default_scenario_allocation_matters() -> None:
     bandwidths, closed-form times) beats the equal split of all 2K links by far, keeps
     every loop stable nearly always, and its excess costs are O(0.1-10)."""
     joint = pytest.importorskip("baselines.joint")
-    env = gym.make("sc3env/MultiLoop-v0")
+    env = gym.make(ENV_ID)
     u = env.unwrapped
     k, horizon, bw = u.n_loops, u.scenario.horizon, u.scenario.bandwidth_hz
     penalty = u.scenario.unstable_penalty * np.array([lp.lqr_scale for lp in u.loops])

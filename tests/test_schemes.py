@@ -21,8 +21,7 @@ from baselines.schemes import (
     read_cell_state,
 )
 from baselines.static5g import STATIC_TIME_FRACTIONS
-
-ENV_ID = "sc3env/MultiLoop-v0"
+from sc3env import ENV_ID
 
 
 def make_env(cls: type, **kwargs) -> gym.Env:

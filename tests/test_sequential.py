@@ -25,9 +25,8 @@ from baselines.sequential import (
     solve_sequential,
 )
 from evaluation.rollout import run_episode
+from sc3env import ENV_ID
 from sc3env.control import dynamic_entropy_step
-
-ENV_ID = "sc3env/MultiLoop-v0"
 
 
 def _env(**kw):

@@ -23,12 +23,13 @@ from agents.shared import (
 )
 from baselines.schemes import JointOptimal, PerLoopOptimal
 from evaluation.rollout import run_episode
+from sc3env import ENV_ID
 
 SHIPPED = Path(__file__).resolve().parent.parent / "agents" / "trained" / "ppo_shared_k248"
 
 
 def _map_and_obs(k: int, seed: int = 0, **kw):
-    env = gym.make("sc3env/MultiLoop-v0", n_loops=k, **kw)
+    env = gym.make(ENV_ID, n_loops=k, **kw)
     obs, _ = env.reset(seed=seed)
     return env, SharedMap.from_env(env), obs
 
@@ -158,7 +159,7 @@ def test_save_load_round_trip_without_pickle(tmp_path):
         "policy.safetensors",
         "shared_policy.json",
     ]
-    env = gym.make("sc3env/MultiLoop-v0", n_loops=4)
+    env = gym.make(ENV_ID, n_loops=4)
     obs, _ = env.reset(seed=0)
     a1, _ = SharedAgent(policy, cfg, env).predict(obs)
     a2, _ = load_shared_agent(tmp_path / "a").for_env(env).predict(obs)
@@ -174,7 +175,7 @@ def test_save_load_round_trip_without_pickle(tmp_path):
     with pytest.raises(ValueError, match="not a shared-policy agent"):
         load_shared_agent(tmp_path / "missing")
     with pytest.raises(ValueError, match="closed_form"):
-        SharedMap.from_env(gym.make("sc3env/MultiLoop-v0", time_control="action"))
+        SharedMap.from_env(gym.make(ENV_ID, time_control="action"))
 
 
 def test_training_is_reproducible_under_a_seed(tmp_path):
@@ -207,7 +208,7 @@ def test_shipped_shared_agent_is_near_optimal_and_beats_per_loop_optimal(k):
 
 
 def test_drop_rule_never_costs_more_than_fit_and_is_bounded_by_enumeration():
-    env = gym.make("sc3env/MultiLoop-v0", n_loops=5, bandwidth_hz=70e3)
+    env = gym.make(ENV_ID, n_loops=5, bandwidth_hz=70e3)
     obs, _ = env.reset(seed=2)
     drop = SharedMap.from_env(env)
     fit = SharedMap.from_env(env, served_rule="fit")
@@ -286,4 +287,4 @@ def test_agent_refuses_an_env_with_other_feature_blocks(tmp_path):
     )
     agent = load_shared_agent(tmp_path / "a")
     with pytest.raises(ValueError, match="features per loop"):
-        agent.for_env(gym.make("sc3env/MultiLoop-v0", n_loops=3, cost_mode="dynamic"))
+        agent.for_env(gym.make(ENV_ID, n_loops=3, cost_mode="dynamic"))

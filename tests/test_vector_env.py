@@ -8,8 +8,7 @@ import pytest
 from gymnasium.vector import AutoresetMode
 
 import sc3env
-
-ENV_ID = "sc3env/MultiLoop-v0"
+from sc3env import ENV_ID
 
 
 def _compare(kw: dict, seeds: list[int], steps: int) -> None:

@@ -1,0 +1,89 @@
+"""The agents trained for issue 12 (delayed CSI) and issue 15 (vehicular, dynamic mode):
+they load, reproduce their recorded actions bitwise and deploy on their env with
+``TrainedAgent.for_env``; the opt-in quantile floors of ``agents/structured.py`` read only
+the observation and the static configuration."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import sc3env  # noqa: F401
+from agents import load_agent
+from agents.structured import RequirementMap
+
+TRAINED = Path(__file__).parents[1] / "agents" / "trained"
+DELAY1 = TRAINED / "ppo_default_delay1"
+VEHICULAR = TRAINED / "ppo_vehicular_dynamic"
+
+
+def _reference(folder: Path) -> tuple[np.ndarray, np.ndarray]:
+    with np.load(folder / "reference_actions.npz", allow_pickle=False) as ref:
+        return ref["observations"], ref["actions"]
+
+
+@pytest.mark.parametrize("folder", [DELAY1, VEHICULAR], ids=lambda p: p.name)
+def test_agent_reproduces_its_reference_actions(folder: Path) -> None:
+    if not folder.exists():
+        pytest.skip(f"{folder.name} not shipped")
+    obs, actions = _reference(folder)
+    agent = load_agent(folder)
+    got, _ = agent.predict(obs, deterministic=True)
+    np.testing.assert_array_equal(got, actions)
+    # Deployed on its own env (for_env rebuilds the map from the static scenario): the same.
+    env = gym.make("sc3env/MultiLoop-v0", **agent.env_kwargs)
+    deployed = agent.for_env(env)
+    again, _ = deployed.predict(obs[:64], deterministic=True)
+    np.testing.assert_array_equal(again, actions[:64])
+
+
+def test_delay_agent_is_deployable_on_the_delayed_env() -> None:
+    if not DELAY1.exists():
+        pytest.skip("ppo_default_delay1 not shipped")
+    agent = load_agent(DELAY1)
+    assert agent.env_kwargs["csi_delay"] == 1
+    assert agent.structure is not None and agent.structure.floor_gain == "quantile"
+    env = gym.make("sc3env/MultiLoop-v0", scenario="default", csi_delay=1, csi_history=16)
+    deployed = agent.for_env(env)
+    obs, _ = env.reset(seed=3_000_000)
+    for _ in range(20):
+        action, _ = deployed.predict(obs, deterministic=True)
+        assert env.action_space.contains(action)
+        obs, reward, terminated, _, _ = env.step(action)
+        assert np.isfinite(reward) and not terminated
+
+
+def test_quantile_floors_never_read_the_true_channel() -> None:
+    # The map is a function of the observation and the static scenario: one built on
+    # another env of the scenario, in another channel state, maps this observation the same.
+    env = gym.make("sc3env/MultiLoop-v0", scenario="default", csi_delay=1, csi_history=4)
+    rmap = RequirementMap.from_env(env, floor_gain="quantile")
+    obs, _ = env.reset(seed=5)
+    for _ in range(3):
+        obs, *_ = env.step(env.action_space.sample())
+    a = np.linspace(-1, 1, 2 * rmap.k)
+    first = rmap.env_action(rmap.plan(obs), a)
+    other = gym.make("sc3env/MultiLoop-v0", scenario="default", csi_delay=1, csi_history=4)
+    other.reset(seed=99)
+    twin = RequirementMap.from_env(other, floor_gain="quantile")
+    np.testing.assert_array_equal(twin.env_action(twin.plan(obs), a), first)
+    # The floors follow the policy's quantile: a lower quantile never gets less bandwidth
+    # for the loop's floor.
+    plan = rmap.plan(obs)
+    lo = rmap.quantile_gains(plan.law, np.full((1, rmap.k), 1e-3))
+    hi = rmap.quantile_gains(plan.law, np.full((1, rmap.k), 0.5))
+    assert np.all(lo <= hi)
+    assert rmap.n_features == 3 * rmap.k + 1
+
+
+def test_quantile_option_is_opt_in() -> None:
+    from agents.structured import STRUCTURE_DEFAULTS
+
+    assert STRUCTURE_DEFAULTS["floor_gain"] == "observed"
+    env = gym.make("sc3env/MultiLoop-v0", scenario="default")
+    assert RequirementMap.from_env(env).n_features == 2 * 4 + 1
+    with pytest.raises(ValueError, match="ul_residual"):
+        RequirementMap.from_env(env, floor_gain="quantile", ul_residual=0.5)
