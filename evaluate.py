@@ -11,8 +11,9 @@ Subcommands (each module is imported only when its subcommand runs):
   (:mod:`evaluation.sequential`);
 * ``shared-policy`` the parameter-shared policy at any K (:mod:`evaluation.shared_policy`).
 
-Each subcommand parses its own options into its own typed ``Args`` dataclass
-(``python evaluate.py <subcommand> --help``).
+Each subcommand declares its options once, as a typed dataclass whose field docstrings are
+the help, parsed by tyro through :func:`evaluation.cli.parse` (``python evaluate.py
+<subcommand> --help``).
 
 Errors: a configuration or argument error (a bad scenario file, loop field, option or agent
 folder) prints one line naming the file, the loop and the field, and exits 2; ``--debug``

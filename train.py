@@ -56,9 +56,7 @@ labelled ``interrupted``, the workers are closed, exit status 130.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import itertools
 import json
 import os
 import platform
@@ -67,22 +65,27 @@ import shlex
 import signal
 import sys
 import time
-import types
-import typing
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
+import tyro
 import yaml
 
 from sc3env.provenance import package_versions
 
 ENV_SHORT = "MultiLoop-v0"
 
+KeyValues = Annotated[
+    tuple[str, ...], tyro.conf.UseAppendAction, tyro.conf.arg(metavar="KEY=VALUE")
+]
+"""A repeatable ``--flag KEY=VALUE`` (one pair per flag)."""
+
 
 @dataclass(frozen=True)
 class Args:
-    """Command-line arguments of ``train.py`` (argparse is generated from these fields)."""
+    """Command-line arguments of ``train.py``: one flag per field (``--field-name``), its
+    docstring the help (parsed by tyro through :func:`evaluation.cli.parse`)."""
 
     algo: str = "ppo"
     """stable-baselines3 algorithm: ppo, sac, td3 or a2c"""
@@ -90,9 +93,9 @@ class Args:
     """scenario preset or TOML/YAML path (the env's ``scenario``)"""
     cost_mode: str = "stationary"
     """``stationary`` (the paper's bound) or ``dynamic`` (entropy-power recursion)"""
-    env: tuple[str, ...] = ()
+    env: KeyValues = ()
     """extra env kwargs ``key=value`` (repeatable; YAML values), e.g. ``--env n_loops=8``"""
-    hyper: tuple[str, ...] = ()
+    hyper: KeyValues = ()
     """hyperparameter overrides ``key=value`` (repeatable; YAML values; dotted = nested)"""
     hyperparams_file: str = ""
     """hyperparameter YAML (empty: ``agents/hyperparams.yaml``)"""
@@ -161,61 +164,17 @@ class Args:
     """Ray head node ``HOST:PORT`` that runs the trials (empty: a local Ray of this machine)"""
 
 
-# -- argparse from the dataclass -----------------------------------------------------------
-def _field_docs() -> dict[str, str]:
-    """The docstring under each field of :class:`Args` (read from the source)."""
-    import ast
-    import inspect
-
-    tree = ast.parse(inspect.getsource(Args))
-    body = tree.body[0].body  # type: ignore[attr-defined]
-    docs: dict[str, str] = {}
-    for node, nxt in itertools.pairwise(body):
-        doc = getattr(nxt, "value", None) if isinstance(nxt, ast.Expr) else None
-        named = isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)
-        if named and isinstance(doc, ast.Constant):
-            docs[node.target.id] = " ".join(str(doc.value).split())  # type: ignore[union-attr]
-    return docs
-
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        description=(__doc__ or "").split("\n\n")[0],
-    )
-    hints = typing.get_type_hints(Args)
-    docs = _field_docs()
-    for f in dataclasses.fields(Args):
-        hint = hints[f.name]
-        flag = "--" + f.name.replace("_", "-")
-        kw: dict[str, Any] = {"help": docs.get(f.name, ""), "dest": f.name}
-        if hint is bool:
-            kw["action"] = argparse.BooleanOptionalAction
-            kw["default"] = f.default
-        elif typing.get_origin(hint) is tuple:
-            item = typing.get_args(hint)[0]
-            if f.name in ("env", "hyper"):
-                kw.update(action="append", type=item, default=None, metavar="KEY=VALUE")
-            else:
-                kw.update(nargs="*", type=item, default=None)
-            kw["help"] += f" (default: {' '.join(map(str, f.default)) or 'none'})"
-            parser.add_argument(flag, **kw)
-            continue
-        else:
-            if isinstance(hint, types.UnionType):
-                hint = next(t for t in typing.get_args(hint) if t is not type(None))
-            kw.update(type=hint, default=f.default)
-        kw["help"] += f" (default: {f.default!r})" if hint is not bool else ""
-        parser.add_argument(flag, **kw)
-    return parser
+# -- the command line, from the dataclass (tyro: evaluation.cli.parse) ---------------------
+PROG = "train.py"
+DESCRIPTION = (__doc__ or "").split("\n\n")[0]
 
 
 def explicit_flags(argv: list[str]) -> set[str]:
-    """The :class:`Args` fields given on the command line (not left at their default)."""
-    parser = build_parser()
-    for action in parser._actions:
-        action.default = argparse.SUPPRESS
-    ns, _ = parser.parse_known_args(argv)
-    return set(vars(ns))
+    """The :class:`Args` fields given on the command line (whatever their value: the
+    ``--resume`` checks refuse a given flag that differs from the checkpoint's)."""
+    from evaluation.cli import given_fields
+
+    return given_fields(Args, argv)
 
 
 def check_run_name(name: str) -> None:
@@ -230,14 +189,12 @@ def check_run_name(name: str) -> None:
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
-    ns = vars(build_parser().parse_args(argv))
-    values = {}
-    for f in dataclasses.fields(Args):
-        value = ns[f.name]
-        if isinstance(f.default, tuple):
-            value = f.default if value is None else tuple(value)
-        values[f.name] = value
-    args = Args(**values)
+    """:class:`Args` from the command line, checked (:func:`validate`). A parse error prints
+    one line and exits 2 (``SystemExit``); a bad value raises ``ValueError`` naming the
+    flag."""
+    from evaluation.cli import parse
+
+    args = parse(Args, argv, prog=PROG, description=DESCRIPTION)
     validate(args)
     return args
 
@@ -454,7 +411,10 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     debug = "--debug" in argv
     try:
-        args = parse_args(argv)
+        try:
+            args = parse_args(argv)
+        except SystemExit as exc:  # --help (0) or a parse error, already printed (2)
+            return exc.code if isinstance(exc.code, int) else 2
         if args.tune_seeds or args.tune_grid:  # trials on Ray: evaluation/tune.py
             from evaluation.tune import run_tune
 
@@ -497,43 +457,61 @@ def _prune_failed(run_dir: Path) -> None:
         shutil.rmtree(run_dir, ignore_errors=True)
 
 
-def _run(args: Args, argv: list[str], stop: _Stop) -> int:
-    import torch
-    from stable_baselines3.common.vec_env import VecNormalize
+@dataclass
+class Setup:
+    """What a run trains: resolved from the flags, or from the checkpoint on ``--resume``."""
 
-    from agents.callbacks import (
-        REFERENCE,
-        REPLAY_BUFFER,
-        HeldOutEval,
-        current_agent,
-        evaluate_policy_cost,
-        load_replay_buffer_npz,
-        plot_learning_curve,
-        read_eval_csv,
-        relative_gap,
-        scheme_costs,
-    )
+    algo: str
+    env_kwargs: dict[str, Any]
+    hyper: dict[str, Any]
+    seed: int
+    n_envs: int
+    reward_transform: str
+    train_seeds: set[int]
+    overrides: dict[str, Any] = dataclasses.field(default_factory=dict)
+    """The ``--hyper`` overrides given on resume (empty for a new run)."""
+    resume_from: Path | None = None
+    previous: dict[str, Any] = dataclasses.field(default_factory=dict)
+    """The checkpoint's ``config.json`` (empty for a new run)."""
+    record: dict[str, Any] = dataclasses.field(default_factory=dict)
+    """The checkpoint's agent record (safe resume only)."""
+
+
+@dataclass
+class RunState:
+    """A run in progress: its folder, envs, model and callback, and what it reports."""
+
+    args: Args
+    setup: Setup
+    run_name: str
+    run_dir: Path
+    command: str
+    eval_steps: int | None
+    cache: Path
+    baselines: dict[str, float]
+    baseline_s: float
+    base_venv: Any
+    venv: Any = None
+    model: Any = None
+    callback: Any = None
+    history: list[dict[str, float]] = dataclasses.field(default_factory=list)
+    start_timesteps: int = 0
+    status: dict[str, Any] = dataclasses.field(default_factory=lambda: {"status": "running"})
+    results: dict[str, Any] = dataclasses.field(default_factory=lambda: {"status": "running"})
+
+
+def resolve_setup(args: Args, given: set[str]) -> Setup:
+    """The algorithm, env kwargs, hyperparameters and seed of the run (the checkpoint's on
+    ``--resume``, where a differing flag is refused), checked before any work: the env,
+    the structure and the algorithm's kwargs must hold."""
     from agents.factory import (
-        ALGOS,
-        ENV_ID,
         AgentFormatError,
         apply_overrides,
-        atomic_write_text,
-        load_agent,
         load_hyperparams,
-        load_policy_weights,
-        load_training_state,
-        make_model,
-        make_vec_env,
         read_agent_record,
         resolve_algo_kwargs,
-        restore_normalization,
-        save_agent,
     )
 
-    given = explicit_flags(argv)
-    torch.set_num_threads(max(1, args.torch_threads))
-    started = time.time()
     resume_from: Path | None = _resume_folder(args.resume) if args.resume else None
     previous: dict[str, Any] = {}
     record: dict[str, Any] = {}
@@ -602,11 +580,63 @@ def _run(args: Args, argv: list[str], stop: _Stop) -> int:
     _check_env(env_kwargs)
     _check_structure(hyper, env_kwargs)
     resolve_algo_kwargs(hyper)
+    return Setup(
+        algo=algo,
+        env_kwargs=env_kwargs,
+        hyper=hyper,
+        seed=seed,
+        n_envs=n_envs,
+        reward_transform=reward_transform,
+        train_seeds=train_seeds,
+        overrides=overrides,
+        resume_from=resume_from,
+        previous=previous,
+        record=record,
+    )
 
-    exp = args.exp_name or f"{algo}_{Path(str(env_kwargs['scenario'])).stem}_" + str(
+
+INHERITED_ON_RESUME = (
+    "out",
+    "baselines",
+    "eval_seeds",
+    "test_seeds",
+    "eval_steps",
+    "eval_freq",
+    "checkpoint_freq",
+)
+"""What ``--resume`` keeps of the checkpoint's run unless the command line names it: where
+the run is written and how it is scored (so a resumed run is scored like the run it
+continues, not with the defaults)."""
+
+
+def inherit_run_settings(args: Args, given: set[str], previous: dict[str, Any]) -> Args:
+    """``args`` with the :data:`INHERITED_ON_RESUME` fields the command line did not name
+    taken from the checkpoint's ``config.json`` (``previous``; a new run: unchanged)."""
+    recorded = previous.get("args") if previous else None
+    if not isinstance(recorded, dict):
+        return args
+    names = {f.name: f for f in dataclasses.fields(Args)}
+    changes: dict[str, Any] = {}
+    for name in INHERITED_ON_RESUME:
+        if name in given or name not in recorded or name not in names:
+            continue
+        value = recorded[name]
+        changes[name] = tuple(value) if isinstance(value, list) else value
+    if not changes:
+        return args
+    new = dataclasses.replace(args, **changes)
+    validate(new)
+    return new
+
+
+def prepare_run_folder(args: Args, setup: Setup, started: float) -> tuple[str, Path, bool]:
+    """The run's name and folder ``OUT/<run_name>`` (created); whether it is new (a failed
+    new run removes it again: :func:`_prune_failed`)."""
+    env_kwargs = setup.env_kwargs
+    exp = args.exp_name or f"{setup.algo}_{Path(str(env_kwargs['scenario'])).stem}_" + str(
         env_kwargs["cost_mode"]
     )
-    run_name = args.run_name or f"{ENV_SHORT}__{exp}__{seed}__{int(started)}"
+    run_name = args.run_name or f"{ENV_SHORT}__{exp}__{setup.seed}__{int(started)}"
     check_run_name(run_name)
     out = Path(args.out)
     run_dir = out / run_name
@@ -614,241 +644,351 @@ def _run(args: Args, argv: list[str], stop: _Stop) -> int:
         raise ConfigError(f"--run-name {run_name!r} would leave --out {args.out}")
     created = not run_dir.exists()
     run_dir.mkdir(parents=True, exist_ok=True)
-    try:
-        eval_steps = args.eval_steps or None
-        command = shlex.join([sys.executable, "train.py", *argv])
+    return run_name, run_dir, created
 
-        # The schemes on the held-out seeds, once (cached under OUT, keyed by content).
-        t_base = time.perf_counter()
-        cache = Path(args.out) / ".scheme_cache"
-        baselines = scheme_costs(args.baselines, env_kwargs, args.eval_seeds, eval_steps, cache)
-        relative_gap(baselines[REFERENCE], baselines[REFERENCE])  # a reference that divides
-        baseline_s = time.perf_counter() - t_base
-        if args.verbose:
-            text = ", ".join(f"{k} {v:.4g}" for k, v in baselines.items())
-            print(f"[{run_name}] schemes on eval seeds: {text} ({baseline_s:.1f}s)", flush=True)
 
-        base_venv = make_vec_env(
-            env_kwargs,
-            n_envs=n_envs,
-            seed=seed,
-            subprocess=args.vec_env == "subproc" and n_envs > 1,
-            normalize=None,
-            reward_transform=reward_transform,
-            structure=hyper.get("structure"),
-            structure_kwargs=hyper.get("structure_kwargs"),
+def score_schemes_and_build_envs(
+    args: Args, argv: list[str], setup: Setup, run_name: str, run_dir: Path
+) -> RunState:
+    """The schemes' costs on the held-out evaluation seeds (once, cached under ``OUT`` by
+    content) and the training envs (``seed .. seed + n_envs - 1``)."""
+    from agents.callbacks import REFERENCE, relative_gap, scheme_costs
+    from agents.factory import make_vec_env
+
+    eval_steps = args.eval_steps or None
+    command = shlex.join([sys.executable, "train.py", *argv])
+    env_kwargs = setup.env_kwargs
+
+    # The schemes on the held-out seeds, once (cached under OUT, keyed by content).
+    t_base = time.perf_counter()
+    cache = Path(args.out) / ".scheme_cache"
+    baselines = scheme_costs(args.baselines, env_kwargs, args.eval_seeds, eval_steps, cache)
+    relative_gap(baselines[REFERENCE], baselines[REFERENCE])  # a reference that divides
+    baseline_s = time.perf_counter() - t_base
+    if args.verbose:
+        text = ", ".join(f"{k} {v:.4g}" for k, v in baselines.items())
+        print(f"[{run_name}] schemes on eval seeds: {text} ({baseline_s:.1f}s)", flush=True)
+
+    base_venv = make_vec_env(
+        env_kwargs,
+        n_envs=setup.n_envs,
+        seed=setup.seed,
+        subprocess=args.vec_env == "subproc" and setup.n_envs > 1,
+        normalize=None,
+        reward_transform=setup.reward_transform,
+        structure=setup.hyper.get("structure"),
+        structure_kwargs=setup.hyper.get("structure_kwargs"),
+    )
+    return RunState(
+        args=args,
+        setup=setup,
+        run_name=run_name,
+        run_dir=run_dir,
+        command=command,
+        eval_steps=eval_steps,
+        cache=cache,
+        baselines=baselines,
+        baseline_s=baseline_s,
+        base_venv=base_venv,
+    )
+
+
+def build_model(state: RunState) -> None:
+    """The model on the normalized envs: new, or restored from the checkpoint (the safe
+    files, or SB3's pickles with ``--trusted-resume``) with its counters and eval history."""
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from agents.callbacks import REPLAY_BUFFER, load_replay_buffer_npz, read_eval_csv
+    from agents.factory import (
+        ALGOS,
+        load_policy_weights,
+        load_training_state,
+        make_model,
+        resolve_algo_kwargs,
+        restore_normalization,
+    )
+
+    args, setup = state.args, state.setup
+    algo, hyper, seed, resume_from = setup.algo, setup.hyper, setup.seed, setup.resume_from
+    overrides, record = setup.overrides, setup.record
+    venv = state.base_venv
+    norm = dict(hyper.get("normalize") or {}) or None
+    if norm is not None and "gamma" in hyper:
+        # Reward scaling follows the algorithm's discount (gamma = 0: per-step rewards).
+        norm.setdefault("gamma", float(hyper["gamma"]))
+    history: list[dict[str, float]] = []
+    start_timesteps = 0
+    tb = str(state.run_dir / "tb") if args.tensorboard else None
+    new_reward = "reward_transform" in overrides or "gamma" in overrides
+    if resume_from is not None and args.trusted_resume:
+        # The old pickle-based path (explicitly trusted): SB3's own loaders.
+        if (resume_from / "vecnormalize.pkl").exists():
+            venv = VecNormalize.load(str(resume_from / "vecnormalize.pkl"), venv)
+            venv.training = True
+        elif norm:
+            venv = VecNormalize(venv, **norm)
+        custom = {
+            k: v
+            for k, v in resolve_algo_kwargs(hyper).items()
+            if k in overrides and k != "policy_kwargs"
+        }
+        model = ALGOS[algo].load(
+            resume_from / "model.zip",
+            env=venv,
+            device=args.device,
+            tensorboard_log=tb,
+            custom_objects=custom or None,
         )
+        if (resume_from / "replay_buffer.pkl").exists() and hasattr(model, "load_replay_buffer"):
+            model.load_replay_buffer(resume_from / "replay_buffer.pkl")
+    elif resume_from is not None:
+        # The safe path: the model rebuilt from the recorded hyperparameters, then the
+        # weights (safetensors), optimizer states (weights_only) and statistics (JSON).
+        saved_norm = record.get("normalization")
+        if saved_norm is not None:
+            venv = restore_normalization(VecNormalize(venv, **(norm or {})), saved_norm)
+            venv.training = True
+        elif norm:
+            venv = VecNormalize(venv, **norm)
+        model = make_model(algo, venv, hyper, seed=seed, tensorboard_log=tb, device=args.device)
+        load_policy_weights(model, resume_from)
+        load_training_state(model, resume_from)
+        counters = record.get("counters", {})
+        model.num_timesteps = int(counters.get("num_timesteps", 0))
+        model._n_updates = int(counters.get("n_updates", 0))
+        if hasattr(model, "_episode_num"):
+            model._episode_num = int(counters.get("episode_num", 0))
+        buffer = getattr(model, "replay_buffer", None)
+        if buffer is not None and (resume_from / REPLAY_BUFFER).exists():
+            load_replay_buffer_npz(buffer, resume_from / REPLAY_BUFFER)
+    else:
+        if norm:
+            venv = VecNormalize(venv, **norm)
+        model = make_model(algo, venv, hyper, seed=seed, tensorboard_log=tb, device=args.device)
+    if resume_from is not None:
+        if new_reward and isinstance(venv, VecNormalize):
+            # Another training reward: its scale is learnt afresh.
+            venv.ret_rms = type(venv.ret_rms)(shape=())
+            venv.gamma = float(hyper.get("gamma", venv.gamma))
+        if (resume_from / "evals.csv").exists():
+            history = read_eval_csv(resume_from / "evals.csv")
+        start_timesteps = int(model.num_timesteps)
+    state.venv, state.model = venv, model
+    state.history, state.start_timesteps = history, start_timesteps
+
+
+def run_config(state: RunState, **extra: Any) -> dict[str, Any]:
+    """The run's ``config.json`` now (strict JSON: NaN/inf become null)."""
+    from agents.factory import ENV_ID
+
+    args, setup = state.args, state.setup
+    return _finite(
+        {
+            "run_name": state.run_name,
+            "algo": setup.algo,
+            "env_id": ENV_ID,
+            "env_kwargs": setup.env_kwargs,
+            "hyperparams": setup.hyper,
+            "seed": setup.seed,
+            "train_env_seeds": sorted(setup.train_seeds),
+            "eval_seeds": list(args.eval_seeds),
+            "test_seeds": list(args.test_seeds),
+            "eval_steps": state.eval_steps,
+            "args": dataclasses.asdict(args),
+            "command": state.command,
+            "cwd": os.getcwd(),
+            "versions": package_versions(),
+            "git_commit": git_commit(),
+            "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count()},
+            "resumed_from": str(setup.resume_from) if setup.resume_from else None,
+            "baselines_eval": state.baselines,
+            "num_timesteps": int(state.model.num_timesteps),
+            **setup.previous.get("lineage", {}),
+            **state.status,
+            **extra,
+        }
+    )
+
+
+def make_callback(state: RunState, stop: _Stop) -> None:
+    """The held-out evaluation and checkpointing callback of the run."""
+    from agents.callbacks import HeldOutEval
+
+    args = state.args
+    state.callback = HeldOutEval(
+        run_dir=state.run_dir,
+        env_kwargs=state.setup.env_kwargs,
+        seeds=args.eval_seeds,
+        n_steps=state.eval_steps,
+        baselines=state.baselines,
+        config=lambda **extra: run_config(state, **extra),
+        eval_freq=args.eval_freq or max(args.timesteps, 1),
+        checkpoint_freq=args.checkpoint_freq,
+        keep_checkpoints=args.keep_checkpoints,
+        history=state.history,
+        save_replay_buffer=args.save_replay_buffer,
+        verbose=args.verbose,
+        should_stop=lambda: stop.requested,
+    )
+
+
+def save_interrupted(state: RunState, stop: _Stop, phase: str) -> int:
+    """Ctrl-C/SIGTERM in ``phase``: a checkpoint and the run's model labelled
+    ``interrupted`` (not interrupted again while saving); exit status 130."""
+    from agents.factory import atomic_write_text, save_agent
+
+    model, results = state.model, state.results
+    if stop.main_thread:
+        # Saving is not interrupted again: the saved folders stay whole.
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    state.status.update(status="interrupted", interrupted_in=phase)
+    results.update(status="interrupted", interrupted_in=phase)
+    results["timesteps_this_run"] = int(model.num_timesteps - state.start_timesteps)
+    folder = state.callback.checkpoint()
+    save_agent(state.run_dir, model, run_config(state, results=results), state.venv)
+    atomic_write_text(state.run_dir / "results.json", _json(results))
+    print(
+        f"[{state.run_name}] interrupted ({phase}) at {model.num_timesteps} timesteps; "
+        f"model (labelled interrupted) in {state.run_dir}, checkpoint {folder}",
+        file=sys.stderr,
+        flush=True,
+    )
+    return 130
+
+
+def train(state: RunState, stop: _Stop) -> float | None:
+    """``model.learn`` up to ``--timesteps`` in total; the training seconds, or None if a
+    signal stopped it (then the caller saves the interrupted run)."""
+    args = state.args
+    remaining = max(0, args.timesteps - state.start_timesteps)
+    t_train = time.perf_counter()
+    stop.training = True
+    try:
+        state.model.learn(
+            total_timesteps=remaining,
+            callback=state.callback,
+            progress_bar=args.progress_bar,
+            reset_num_timesteps=state.setup.resume_from is None,
+            tb_log_name="run",
+        )
+    except KeyboardInterrupt:
+        stop.training = False
+        return None
+    stop.training = False
+    if stop.requested:
+        return None
+    return time.perf_counter() - t_train
+
+
+def score_on_test_seeds(state: RunState, train_s: float, started: float) -> None:
+    """The last evaluation (if the final model has none yet), then the final and the best
+    agents on the test seeds against the reference on the same traces: ``state.results``."""
+    from agents.callbacks import (
+        REFERENCE,
+        current_agent,
+        evaluate_policy_cost,
+        relative_gap,
+        scheme_costs,
+    )
+    from agents.factory import load_agent
+
+    args, callback, model = state.args, state.callback, state.model
+    env_kwargs = state.setup.env_kwargs
+    if not callback.rows or callback.rows[-1]["timesteps"] < model.num_timesteps:
+        callback.evaluate()
+    final_eval = callback.rows[-1]
+
+    # Test seeds: the final and the best agent, plus the reference on the same traces.
+    test_steps = state.eval_steps
+    test_base = scheme_costs(args.baselines, env_kwargs, args.test_seeds, test_steps, state.cache)
+    ref = test_base[REFERENCE]
+    final_agent = current_agent(model, state.venv, run_config(state))
+    final_test = evaluate_policy_cost(
+        lambda env: final_agent, env_kwargs, args.test_seeds, test_steps
+    ).cost
+    state.results.update(
+        {
+            "status": "complete",
+            "train_wall_s": round(train_s, 1),
+            "total_wall_s": round(time.time() - started, 1),
+            "baseline_eval_s": round(state.baseline_s, 1),
+            "timesteps_this_run": int(model.num_timesteps - state.start_timesteps),
+            "final_eval": final_eval,
+            "test": {
+                "schemes": test_base,
+                "final_cost": final_test,
+                "final_gap": relative_gap(final_test, ref),
+            },
+        }
+    )
+    if (state.run_dir / "best" / "manifest.json").exists():
+        best = load_agent(state.run_dir / "best")
+        best_test = evaluate_policy_cost(lambda env: best, env_kwargs, args.test_seeds, test_steps)
+        state.results["test"]["best_cost"] = best_test.cost
+        state.results["test"]["best_gap"] = relative_gap(best_test.cost, ref)
+
+
+def write_results(state: RunState, train_s: float) -> None:
+    """The complete run: the agent and ``config.json``, ``learning_curve.png`` and
+    ``results.json``; one summary line if verbose."""
+    from agents.callbacks import REFERENCE, plot_learning_curve
+    from agents.factory import atomic_write_text, save_agent
+
+    results, model, run_dir = state.results, state.model, state.run_dir
+    state.status["status"] = "complete"
+    save_agent(run_dir, model, run_config(state, results=results), state.venv)
+    plot_learning_curve(
+        state.callback.rows, state.baselines, run_dir / "learning_curve.png", title=state.run_name
+    )
+    atomic_write_text(run_dir / "results.json", _json(results))
+    if state.args.verbose:
+        t = results["test"]
+        ref = t["schemes"][REFERENCE]
+        print(
+            f"[{state.run_name}] {model.num_timesteps} timesteps, train {train_s:.0f}s; test "
+            f"seeds: final {t['final_cost']:.4f} (gap {100 * t['final_gap']:+.2f}%), "
+            f"{REFERENCE} {ref:.4f}; saved to {run_dir}",
+            flush=True,
+        )
+
+
+def _run(args: Args, argv: list[str], stop: _Stop) -> int:
+    """The run's steps: resolve the setup, prepare the run folder, score the schemes and
+    build the envs, build the model, train, score on the test seeds, write the results (a
+    failed new run leaves no folder; an interrupted one is saved labelled so)."""
+    import torch
+
+    given = explicit_flags(argv)
+    torch.set_num_threads(max(1, args.torch_threads))
+    started = time.time()
+    setup = resolve_setup(args, given)
+    args = inherit_run_settings(args, given, setup.previous)
+    run_name, run_dir, created = prepare_run_folder(args, setup, started)
+    try:
+        state = score_schemes_and_build_envs(args, argv, setup, run_name, run_dir)
     except BaseException:
         if created:
             _prune_failed(run_dir)
         raise
-    venv = base_venv
     try:
-        norm = dict(hyper.get("normalize") or {}) or None
-        if norm is not None and "gamma" in hyper:
-            # Reward scaling follows the algorithm's discount (gamma = 0: per-step rewards).
-            norm.setdefault("gamma", float(hyper["gamma"]))
-        history: list[dict[str, float]] = []
-        start_timesteps = 0
-        tb = str(run_dir / "tb") if args.tensorboard else None
-        new_reward = "reward_transform" in overrides or "gamma" in overrides
-        if resume_from is not None and args.trusted_resume:
-            # The old pickle-based path (explicitly trusted): SB3's own loaders.
-            if (resume_from / "vecnormalize.pkl").exists():
-                venv = VecNormalize.load(str(resume_from / "vecnormalize.pkl"), venv)
-                venv.training = True
-            elif norm:
-                venv = VecNormalize(venv, **norm)
-            custom = {
-                k: v
-                for k, v in resolve_algo_kwargs(hyper).items()
-                if k in overrides and k != "policy_kwargs"
-            }
-            model = ALGOS[algo].load(
-                resume_from / "model.zip",
-                env=venv,
-                device=args.device,
-                tensorboard_log=tb,
-                custom_objects=custom or None,
-            )
-            if (resume_from / "replay_buffer.pkl").exists() and hasattr(
-                model, "load_replay_buffer"
-            ):
-                model.load_replay_buffer(resume_from / "replay_buffer.pkl")
-        elif resume_from is not None:
-            # The safe path: the model rebuilt from the recorded hyperparameters, then the
-            # weights (safetensors), optimizer states (weights_only) and statistics (JSON).
-            saved_norm = record.get("normalization")
-            if saved_norm is not None:
-                venv = restore_normalization(VecNormalize(venv, **(norm or {})), saved_norm)
-                venv.training = True
-            elif norm:
-                venv = VecNormalize(venv, **norm)
-            model = make_model(algo, venv, hyper, seed=seed, tensorboard_log=tb, device=args.device)
-            load_policy_weights(model, resume_from)
-            load_training_state(model, resume_from)
-            counters = record.get("counters", {})
-            model.num_timesteps = int(counters.get("num_timesteps", 0))
-            model._n_updates = int(counters.get("n_updates", 0))
-            if hasattr(model, "_episode_num"):
-                model._episode_num = int(counters.get("episode_num", 0))
-            buffer = getattr(model, "replay_buffer", None)
-            if buffer is not None and (resume_from / REPLAY_BUFFER).exists():
-                load_replay_buffer_npz(buffer, resume_from / REPLAY_BUFFER)
-        else:
-            if norm:
-                venv = VecNormalize(venv, **norm)
-            model = make_model(algo, venv, hyper, seed=seed, tensorboard_log=tb, device=args.device)
-        if resume_from is not None:
-            if new_reward and isinstance(venv, VecNormalize):
-                # Another training reward: its scale is learnt afresh.
-                venv.ret_rms = type(venv.ret_rms)(shape=())
-                venv.gamma = float(hyper.get("gamma", venv.gamma))
-            if (resume_from / "evals.csv").exists():
-                history = read_eval_csv(resume_from / "evals.csv")
-            start_timesteps = int(model.num_timesteps)
-        status: dict[str, Any] = {"status": "running"}
-
-        def config(**extra: Any) -> dict[str, Any]:
-            return _finite(
-                {
-                    "run_name": run_name,
-                    "algo": algo,
-                    "env_id": ENV_ID,
-                    "env_kwargs": env_kwargs,
-                    "hyperparams": hyper,
-                    "seed": seed,
-                    "train_env_seeds": sorted(train_seeds),
-                    "eval_seeds": list(args.eval_seeds),
-                    "test_seeds": list(args.test_seeds),
-                    "eval_steps": eval_steps,
-                    "args": dataclasses.asdict(args),
-                    "command": command,
-                    "cwd": os.getcwd(),
-                    "versions": package_versions(),
-                    "git_commit": git_commit(),
-                    "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count()},
-                    "resumed_from": str(resume_from) if resume_from else None,
-                    "baselines_eval": baselines,
-                    "num_timesteps": int(model.num_timesteps),
-                    **previous.get("lineage", {}),
-                    **status,
-                    **extra,
-                }
-            )
-
-        callback = HeldOutEval(
-            run_dir=run_dir,
-            env_kwargs=env_kwargs,
-            seeds=args.eval_seeds,
-            n_steps=eval_steps,
-            baselines=baselines,
-            config=config,
-            eval_freq=args.eval_freq or max(args.timesteps, 1),
-            checkpoint_freq=args.checkpoint_freq,
-            keep_checkpoints=args.keep_checkpoints,
-            history=history,
-            save_replay_buffer=args.save_replay_buffer,
-            verbose=args.verbose,
-            should_stop=lambda: stop.requested,
-        )
-        remaining = max(0, args.timesteps - start_timesteps)
-        t_train = time.perf_counter()
-        results: dict[str, Any] = {"status": "running"}
-
-        def interrupted(phase: str) -> int:
-            if stop.main_thread:
-                # Saving is not interrupted again: the saved folders stay whole.
-                signal.signal(signal.SIGINT, signal.SIG_IGN)
-                signal.signal(signal.SIGTERM, signal.SIG_IGN)
-            status.update(status="interrupted", interrupted_in=phase)
-            results.update(status="interrupted", interrupted_in=phase)
-            results["timesteps_this_run"] = int(model.num_timesteps - start_timesteps)
-            folder = callback.checkpoint()
-            save_agent(run_dir, model, config(results=results), venv)
-            atomic_write_text(run_dir / "results.json", _json(results))
-            print(
-                f"[{run_name}] interrupted ({phase}) at {model.num_timesteps} timesteps; "
-                f"model (labelled interrupted) in {run_dir}, checkpoint {folder}",
-                file=sys.stderr,
-                flush=True,
-            )
-            return 130
-
-        stop.training = True
+        build_model(state)
+        make_callback(state, stop)
+        train_s = train(state, stop)
+        if train_s is None:
+            return save_interrupted(state, stop, "training")
         try:
-            model.learn(
-                total_timesteps=remaining,
-                callback=callback,
-                progress_bar=args.progress_bar,
-                reset_num_timesteps=resume_from is None,
-                tb_log_name="run",
-            )
+            score_on_test_seeds(state, train_s, started)
         except KeyboardInterrupt:
-            stop.training = False
-            return interrupted("training")
-        stop.training = False
-        if stop.requested:
-            return interrupted("training")
-        train_s = time.perf_counter() - t_train
-        try:
-            if not callback.rows or callback.rows[-1]["timesteps"] < model.num_timesteps:
-                callback.evaluate()
-            final_eval = callback.rows[-1]
-
-            # Test seeds: the final and the best agent, plus the reference on the same traces.
-            test_steps = eval_steps
-            test_base = scheme_costs(args.baselines, env_kwargs, args.test_seeds, test_steps, cache)
-            ref = test_base[REFERENCE]
-            final_agent = current_agent(model, venv, config())
-            final_test = evaluate_policy_cost(
-                lambda env: final_agent, env_kwargs, args.test_seeds, test_steps
-            ).cost
-            results.update(
-                {
-                    "status": "complete",
-                    "train_wall_s": round(train_s, 1),
-                    "total_wall_s": round(time.time() - started, 1),
-                    "baseline_eval_s": round(baseline_s, 1),
-                    "timesteps_this_run": int(model.num_timesteps - start_timesteps),
-                    "final_eval": final_eval,
-                    "test": {
-                        "schemes": test_base,
-                        "final_cost": final_test,
-                        "final_gap": relative_gap(final_test, ref),
-                    },
-                }
-            )
-            if (run_dir / "best" / "manifest.json").exists():
-                best = load_agent(run_dir / "best")
-                best_test = evaluate_policy_cost(
-                    lambda env: best, env_kwargs, args.test_seeds, test_steps
-                )
-                results["test"]["best_cost"] = best_test.cost
-                results["test"]["best_gap"] = relative_gap(best_test.cost, ref)
-        except KeyboardInterrupt:
-            return interrupted("test phase")
-        status["status"] = "complete"
-        save_agent(run_dir, model, config(results=results), venv)
-        plot_learning_curve(
-            callback.rows, baselines, run_dir / "learning_curve.png", title=run_name
-        )
-        atomic_write_text(run_dir / "results.json", _json(results))
-        if args.verbose:
-            t = results["test"]
-            print(
-                f"[{run_name}] {model.num_timesteps} timesteps, train {train_s:.0f}s; test seeds: "
-                f"final {t['final_cost']:.4f} (gap {100 * t['final_gap']:+.2f}%), "
-                f"{REFERENCE} {ref:.4f}; saved to {run_dir}",
-                flush=True,
-            )
+            return save_interrupted(state, stop, "test phase")
+        write_results(state, train_s)
         return 0
     except BaseException:
         if created:
             _prune_failed(run_dir)
         raise
     finally:
-        base_venv.close()
+        state.base_venv.close()
 
 
 if __name__ == "__main__":

@@ -13,12 +13,14 @@ so that a test can show the new files reproduce them.
 
 from __future__ import annotations
 
-import argparse
 import json
+import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
+import tyro
 
 from agents.factory import (
     ENV_ID,
@@ -92,14 +94,29 @@ def convert(folder: str | Path, *, n_check: int = 10_000, n_keep: int = 512) -> 
     }
 
 
+@dataclass(frozen=True)
+class CliArgs:
+    """The command line of ``python -m agents.convert`` (parsed by tyro, one flag per field,
+    its docstring the help)."""
+
+    folders: tyro.conf.Positional[tuple[Path, ...]]
+    """agent folders to convert"""
+    n_check: int = 10_000
+    """observations on which the converted agent must act identically"""
+    drop_pickles: bool = False
+    """remove vecnormalize.pkl afterwards"""
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=(__doc__ or "").split("\n\n")[0])
-    parser.add_argument("folders", nargs="+", type=Path)
-    parser.add_argument("--n-check", type=int, default=10_000)
-    parser.add_argument(
-        "--drop-pickles", action="store_true", help="remove vecnormalize.pkl afterwards"
+    ns = tyro.cli(
+        CliArgs,
+        args=None if argv is None else list(argv),
+        prog="python -m agents.convert",
+        description=(__doc__ or "").split("\n\n")[0],
     )
-    ns = parser.parse_args(argv)
+    if not ns.folders:
+        print("python -m agents.convert: error: give at least one agent folder", file=sys.stderr)
+        return 2
     for folder in ns.folders:
         print(json.dumps(convert(folder, n_check=ns.n_check)), flush=True)
         if ns.drop_pickles and (folder / "vecnormalize.pkl").exists():

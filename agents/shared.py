@@ -48,7 +48,6 @@ CLI: ``python -m agents.shared --out DIR --timesteps N --seed S`` (see
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import time
@@ -602,18 +601,49 @@ def train_shared(
     return config
 
 
+@dataclass(frozen=True)
+class CliArgs:
+    """Train the parameter-shared PPO scheduler (``python -m agents.shared``; parsed by
+    tyro, one flag per field, its docstring the help)."""
+
+    out: str
+    """output folder of the shared agent"""
+    timesteps: int = 1_000_000
+    """training loop-steps"""
+    seed: int = 0
+    """seed of the model and the cells"""
+    cells: str = "2:8,4:8,8:8"
+    """K:count pairs of default cells"""
+    torch_threads: int = 1
+    """torch CPU threads"""
+    credit: str = "difference"
+    """credit assignment: one of CREDITS"""
+    served_rule: str = "drop"
+    """served-set rule: one of SERVED_RULES"""
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     import sys
 
-    p = argparse.ArgumentParser(description="Train the parameter-shared PPO scheduler.")
-    p.add_argument("--out", required=True)
-    p.add_argument("--timesteps", type=int, default=1_000_000)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--cells", default="2:8,4:8,8:8", help="K:count pairs of default cells")
-    p.add_argument("--torch-threads", type=int, default=1)
-    p.add_argument("--credit", choices=CREDITS, default="difference")
-    p.add_argument("--served-rule", choices=SERVED_RULES, default="drop")
-    args = p.parse_args(argv)
+    import tyro
+
+    args = tyro.cli(
+        CliArgs,
+        args=None if argv is None else list(argv),
+        prog="python -m agents.shared",
+        description="Train the parameter-shared PPO scheduler.",
+    )
+    for flag, value, choices in (
+        ("--credit", args.credit, CREDITS),
+        ("--served-rule", args.served_rule, SERVED_RULES),
+    ):
+        if value not in choices:
+            print(
+                f"python -m agents.shared: error: {flag} must be one of {list(choices)}, got "
+                f"{value!r}",
+                file=sys.stderr,
+            )
+            raise SystemExit(2)
     torch.set_num_threads(args.torch_threads)
     try:
         cells = tuple(tuple(int(x) for x in c.split(":")) for c in args.cells.split(","))

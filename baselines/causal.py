@@ -1,5 +1,7 @@
 """Causal schedulers under imperfect CSI (``privileged = False``; ``docs/csi.md``).
 
+One concept (hence its size): the causal schedulers and the conditional law they share.
+
 They read only the observation (its gains, CSI age, history and, in dynamic mode, the
 entropy feature), their own history of observations and the scenario's static configuration.
 What a deployed scheduler would have to learn, each link's large-scale gain ``L`` and the

@@ -31,7 +31,7 @@ import numpy as np
 
 from baselines.causal import Predictive
 from baselines.schemes import SCHEMES
-from baselines.sequential import SequentialProblem, _check_env, _Program
+from baselines.sequential import SequentialProblem, WindowPlanner, _check_env
 
 __all__ = ["PredictiveMPC", "PredictiveMPC2", "PredictiveMPC5"]
 
@@ -61,9 +61,13 @@ class PredictiveMPC(Predictive):
         self._episode_cycles = int(sc.horizon)
         self._bandwidth_hz = float(sc.bandwidth_hz)
         self._unstable_penalty = float(sc.unstable_penalty)
-        self._programs: dict[int, _Program] = {}
-        self.fallbacks = 0
-        """Cycles whose program failed numerically (then decided by Predictive)."""
+        self._planner = WindowPlanner()
+
+    @property
+    def fallbacks(self) -> int:
+        """Cycles whose cached program failed numerically (re-solved afresh or, if that
+        failed too, decided by Predictive)."""
+        return self._planner.fallbacks
 
     def window(self, obs: np.ndarray, age: np.ndarray) -> SequentialProblem:
         """The planning window of the first env of ``obs``: predicted gains ``(H', K)``
@@ -84,24 +88,8 @@ class PredictiveMPC(Predictive):
     def allocate_causal(self, obs: np.ndarray, age: np.ndarray) -> dict[str, np.ndarray]:
         if obs.shape[0] != 1:
             raise ValueError(f"{type(self).__name__} runs on a single (unbatched) env")
-        window = self.window(obs, age)
-        length = window.n_cycles
-        prog = self._programs.get(length)
-        try:
-            if prog is None:  # compiled once per window length
-                prog = self._programs[length] = _Program(window, parametrized=True)
-            else:
-                prog.update(window)
-            prog.solve()
-        except ValueError:
-            self.fallbacks += 1
-            try:
-                prog = _Program(window)
-                prog.solve()
-            except ValueError:
-                return super().allocate_causal(obs, age)
-        b_u, b_d = prog.allocation()
-        return {"bandwidth_ul_hz": b_u[:1], "bandwidth_dl_hz": b_d[:1]}
+        alloc = self._planner.first_cycle(self.window(obs, age))
+        return super().allocate_causal(obs, age) if alloc is None else alloc
 
 
 class PredictiveMPC2(PredictiveMPC):

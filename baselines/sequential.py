@@ -1,5 +1,8 @@
 """The sequential problem of the dynamic cost mode: a clairvoyant bound and MPC.
 
+One concept (hence its size): the sequential problem (its convex program, the certified
+bound and the schemes built on them).
+
 In ``cost_mode="dynamic"`` each loop carries an entropy power ``N`` that evolves as
 ``N' = min(|det A|^(2/n) 2^(-2 D / n) N + N(v), N_cap)`` (:class:`sc3env.env.DynamicCost`),
 and a cycle's excess is ``w (N' / N(v) - 1)`` with ``w = n |det M|^(1/n) N(v)``. The myopic
@@ -701,6 +704,39 @@ class Clairvoyant(Scheme):
         }
 
 
+class WindowPlanner:
+    """The receding-horizon step of :class:`MPC` and of its causal twin
+    (:class:`baselines.causal_mpc.PredictiveMPC`): one parametrized program per window length
+    (compiled once, its data reloaded every cycle), solved; a numerical failure is retried
+    with a freshly compiled program, and if that fails too the caller decides the cycle."""
+
+    def __init__(self) -> None:
+        self._programs: dict[int, _Program] = {}
+        self.fallbacks = 0
+        """Cycles whose cached program failed numerically."""
+
+    def first_cycle(self, window: SequentialProblem) -> dict[str, np.ndarray] | None:
+        """The first cycle's bandwidths ``(1, K)`` of the window's optimal schedule, or None
+        when no program could solve it."""
+        length = window.n_cycles
+        prog = self._programs.get(length)
+        if prog is None:
+            prog = self._programs[length] = _Program(window, parametrized=True)
+        else:
+            prog.update(window)
+        try:
+            prog.solve()
+        except ValueError:
+            self.fallbacks += 1
+            try:
+                prog = _Program(window)
+                prog.solve()
+            except ValueError:
+                return None
+        b_u, b_d = prog.allocation()
+        return {"bandwidth_ul_hz": b_u[:1], "bandwidth_dl_hz": b_d[:1]}
+
+
 class MPC(Scheme):
     """Receding-horizon control with perfect lookahead (privileged, non-causal): every cycle
     it solves the convex program over the next ``horizon`` cycles (fewer near the episode's
@@ -719,12 +755,15 @@ class MPC(Scheme):
         if isinstance(h, bool) or not isinstance(h, int | np.integer) or h < 1:
             raise ValueError(f"horizon must be an integer >= 1, got {horizon!r}")
         self.horizon = int(h)
-        self._programs: dict[int, _Program] = {}
+        self._planner = WindowPlanner()
         self._myopic = JointOptimal(env)
-        self.fallbacks = 0
+        self._trace: SequentialProblem | None = None
+
+    @property
+    def fallbacks(self) -> int:
         """Cycles whose cached program failed numerically (then re-solved afresh, or, if
         that failed too, decided by the myopic JointOptimal)."""
-        self._trace: SequentialProblem | None = None
+        return self._planner.fallbacks
 
     def allocate(self, state: CellState) -> dict[str, np.ndarray]:
         core = self.env.unwrapped
@@ -735,23 +774,8 @@ class MPC(Scheme):
         start = cycle - self._offset
         length = min(self.horizon, self._trace.n_cycles - start)
         window = self._trace.window(start, length, _entropy_ratio(core))
-        prog = self._programs.get(length)
-        if prog is None:  # compiled once per window length
-            prog = self._programs[length] = _Program(window, parametrized=True)
-        else:
-            prog.update(window)
-        try:
-            prog.solve()
-        except ValueError:
-            # Rare numerical failures: a freshly compiled program, then the myopic optimum.
-            self.fallbacks += 1
-            try:
-                prog = _Program(window)
-                prog.solve()
-            except ValueError:
-                return self._myopic.allocate(state)
-        b_u, b_d = prog.allocation()
-        return {"bandwidth_ul_hz": b_u[:1], "bandwidth_dl_hz": b_d[:1]}
+        alloc = self._planner.first_cycle(window)
+        return self._myopic.allocate(state) if alloc is None else alloc
 
 
 class MPC1(MPC):

@@ -15,7 +15,13 @@ shared machine run it a few times, the ratios are what compare):
   (Sionna TR 38.901 TDL-A, the ``sionna`` extra), the reset cost per episode (channel
   trace generation included) and the steps/s within an episode and over whole episodes
   (resets included), single env (K = 4) and vector env (``--backend-envs``, K = 4).
-  ``--backends-only`` skips the CartPole comparison.
+  ``--backends-only`` skips the CartPole comparison;
+* ``vector_step_over_rng=<x>`` (last line; ``--ratio-only`` prints just it): the time of a
+  vector env step (N = 1024, K = 8), amortized over whole episodes *resets included* (the
+  episode's channel chunk is generated in ``reset``), over the time to draw that step's own
+  random numbers: the Gaussian innovations of one cycle from the same 1024 per-env
+  generators, each drawing a chunk of cycles per call as the env does (goal x <= 2). The
+  ratio with resets left out (``steps_only``) is printed beside it.
 """
 
 from __future__ import annotations
@@ -124,6 +130,60 @@ def backends(episodes: int = 5, n_envs: int = 64, n_loops: int = 4) -> list[tupl
     return rows
 
 
+def vector_step_over_rng(
+    num_envs: int = 1024, n_loops: int = 8, episodes: int = 5
+) -> dict[str, float]:
+    """Seconds per vector env step (whole episodes, resets included; and steps only) and
+    per cycle of drawing its Gaussian innovations (per-env generators, a chunk per call),
+    each the best of ``episodes``, and their ratios."""
+    from sc3env.channel import ChannelParams
+    from sc3env.core import MAX_CHUNK_CYCLES
+    from sc3env.vector import MultiLoopVectorEnv
+
+    env = MultiLoopVectorEnv(num_envs=num_envs, n_loops=n_loops)
+    env.action_space.seed(0)
+    actions = [env.action_space.sample() for _ in range(16)]
+    horizon = env.scenario.horizon
+    n_normals = ChannelParams.from_scenario(env.scenario).innovation_sizes[0]
+    cycles = min(horizon + 1, MAX_CHUNK_CYCLES)  # the env's chunk: one call per generator
+    rngs = [np.random.default_rng(i) for i in range(num_envs)]
+    rows = np.empty((num_envs, cycles * n_normals))
+    env.reset(seed=0)  # warm-up
+    best_episode = best_steps = best_rng = math.inf
+    for i in range(episodes):  # episode and draws interleaved: the same machine load
+        t0 = time.perf_counter()
+        env.reset(seed=i + 1)
+        t1 = time.perf_counter()
+        for t in range(horizon):  # ends truncated: the next call is a reset
+            env.step(actions[t % 16])
+        t2 = time.perf_counter()
+        for rng, row in zip(rngs, rows, strict=True):
+            rng.standard_normal(out=row)
+        t3 = time.perf_counter()
+        best_episode = min(best_episode, (t2 - t0) / horizon)
+        best_steps = min(best_steps, (t2 - t1) / horizon)
+        best_rng = min(best_rng, (t3 - t2) / cycles)
+    return {
+        "step_s": best_episode,
+        "step_s_steps_only": best_steps,
+        "rng_s_per_cycle": best_rng,
+        "vector_step_over_rng": best_episode / best_rng,
+        "steps_only_over_rng": best_steps / best_rng,
+    }
+
+
+def _print_ratio(num_envs: int, n_loops: int, episodes: int) -> dict[str, float]:
+    r = vector_step_over_rng(num_envs, n_loops, episodes)
+    print(
+        f"vector step (N={num_envs}, K={n_loops}): {1e3 * r['step_s']:.3f} ms with resets, "
+        f"{1e3 * r['step_s_steps_only']:.3f} ms steps only; its innovations: "
+        f"{1e3 * r['rng_s_per_cycle']:.3f} ms; steps_only_over_rng="
+        f"{r['steps_only_over_rng']:.2f}"
+    )
+    print(f"vector_step_over_rng={r['vector_step_over_rng']:.2f}")
+    return r
+
+
 def _best(fn: Callable[[], float], repeats: int) -> float:
     return max(fn() for _ in range(repeats))
 
@@ -139,7 +199,10 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     parser.add_argument("--backends-only", action="store_true", help="only the backends")
     parser.add_argument("--backend-envs", type=int, default=64, help="vector env size there")
     parser.add_argument("--backend-episodes", type=int, default=5, help="episodes (best of)")
+    parser.add_argument("--ratio-only", action="store_true", help="only vector_step_over_rng")
     args = parser.parse_args(argv)
+    if args.ratio_only:
+        return _print_ratio(args.num_envs, args.vector_loops, args.repeats)
     if args.backends or args.backends_only:
         rows_b = backends(args.backend_episodes, args.backend_envs, args.single_loops)
         for name, value in rows_b:
@@ -187,7 +250,8 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     ]
     for name, value in rows:
         print(f"{name:58s} {value:14.4g}")
-    return dict(rows)
+    ratio = _print_ratio(n, k2, args.repeats)
+    return {**dict(rows), "vector_step_over_rng": ratio["vector_step_over_rng"]}
 
 
 if __name__ == "__main__":

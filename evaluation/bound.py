@@ -1,5 +1,7 @@
 """How close real quantized loops get to the paper's LQR bound (``evaluate.py bound --out DIR``).
 
+One concept (hence its size): the bound-against-simulation study, sweeps, tables and plots.
+
 The paper's cost (eq. (9)) is a lower bound from rate-cost theory (Kostina & Hassibi 2019).
 This runs the simulated code-controllers of :mod:`sc3env.plant_sim` and writes to ``DIR``:
 
@@ -37,11 +39,12 @@ import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
+import tyro
 
-from evaluation.cli import ArgumentParser
+from evaluation.cli import fail, parse
 from evaluation.plotting import pyplot
 from sc3env import ENV_ID
 from sc3env.control import Plant, dynamic_cost, dynamic_entropy_step, lqr_cost_bound
@@ -57,7 +60,7 @@ from sc3env.plant_sim import (
 )
 from sc3env.provenance import git_commit, package_versions
 
-__all__ = ["Args", "PlantCase", "main", "parse_args", "run"]
+__all__ = ["Args", "CliArgs", "PlantCase", "main", "parse_args", "run"]
 
 CODES = ("ecsq", "ecdq", "fixed")
 PAPER_OPERATING_BITS = 1012.0
@@ -95,54 +98,80 @@ class Args:
             raise ValueError(f"warmup must be >= 0, got {self.warmup}")
 
 
-def parse_args(argv: Sequence[str] | None = None) -> Args:
-    p = ArgumentParser(
-        prog="evaluate.py bound",
-        description="Simulated quantized loops against the paper's LQR bound.",
-    )
-    p.add_argument("--out", type=Path, required=True, help="output directory")
-    p.add_argument("--seed", type=int, default=Args.seed)
-    sizes = ("replicas", "cycles", "warmup", "trace_cycles", "trace_replicas")
-    for name in sizes:
-        default = getattr(Args, name)
-        p.add_argument(
-            f"--{name.replace('_', '-')}", type=int, default=None, help=f"default {default}"
-        )
-    p.add_argument("--quick", action="store_true", help="a fast smoke run (rough numbers)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
-    ns = p.parse_args(argv)
-    given = [f"--{n.replace('_', '-')}" for n in sizes if getattr(ns, n) is not None]
-    if ns.quick and given:
-        p.error(f"--quick sets the sizes itself: give it or {', '.join(given)}, not both")
-    try:
-        return _args_from(ns)
-    except ValueError as exc:
-        p.error(str(exc))
+_SIZES = ("replicas", "cycles", "warmup", "trace_cycles", "trace_replicas")
 
 
-def _args_from(ns: Any) -> Args:
-    if ns.quick:
+@dataclass(frozen=True)
+class CliArgs:
+    """The command line of ``evaluate.py bound`` (one flag per field, its docstring the
+    help): :meth:`to_args` turns it into :class:`Args`."""
+
+    out: Path
+    """output directory (created)"""
+    seed: int = Args.seed
+    """seeds everything: plants, rate traces, process noise, dither"""
+    replicas: Annotated[
+        int | None, tyro.conf.arg(metavar="INT", help_behavior_hint="(default: 16)")
+    ] = None
+    """independent replicas per rate (the error bars come from their spread)"""
+    cycles: Annotated[
+        int | None, tyro.conf.arg(metavar="INT", help_behavior_hint="(default: 1500)")
+    ] = None
+    """cycles per replica in the constant-rate sweep, after the warm-up"""
+    warmup: Annotated[
+        int | None, tyro.conf.arg(metavar="INT", help_behavior_hint="(default: 400)")
+    ] = None
+    """cycles discarded before averaging"""
+    trace_cycles: Annotated[
+        int | None, tyro.conf.arg(metavar="INT", help_behavior_hint="(default: 600)")
+    ] = None
+    """length of the time-varying rate trace"""
+    trace_replicas: Annotated[
+        int | None, tyro.conf.arg(metavar="INT", help_behavior_hint="(default: 64)")
+    ] = None
+    """replicas that run the trace (the simulated cost is their mean)"""
+    quick: bool = False
+    """a fast smoke run (rough numbers); sets the sizes itself"""
+    progress: bool = True
+    """show progress bars (tqdm, on stderr)"""
+
+    def to_args(self) -> Args:
+        """The checked :class:`Args` (``ValueError`` naming the flag)."""
+        given = [f"--{n.replace('_', '-')}" for n in _SIZES if getattr(self, n) is not None]
+        if self.quick and given:
+            raise ValueError(
+                f"--quick sets the sizes itself: give it or {', '.join(given)}, not both"
+            )
+        if self.quick:
+            return Args(
+                out=self.out,
+                seed=self.seed,
+                quick=True,
+                replicas=4,
+                cycles=40,
+                warmup=10,
+                trace_cycles=40,
+                trace_replicas=4,
+                progress=self.progress,
+            )
         return Args(
-            out=ns.out,
-            seed=ns.seed,
-            quick=True,
-            replicas=4,
-            cycles=40,
-            warmup=10,
-            trace_cycles=40,
-            trace_replicas=4,
-            progress=not ns.no_progress,
+            out=self.out,
+            seed=self.seed,
+            progress=self.progress,
+            **{n: getattr(self, n) for n in _SIZES if getattr(self, n) is not None},
         )
-    return Args(
-        out=ns.out,
-        seed=ns.seed,
-        progress=not ns.no_progress,
-        **{
-            n: getattr(ns, n)
-            for n in ("replicas", "cycles", "warmup", "trace_cycles", "trace_replicas")
-            if getattr(ns, n) is not None
-        },
-    )
+
+
+def parse_args(argv: Sequence[str] | None = None) -> Args:
+    """:class:`Args` from the command line (:class:`CliArgs`); a bad argument prints one
+    line and exits 2."""
+    prog = "evaluate.py bound"
+    description = "Simulated quantized loops against the paper's LQR bound."
+    cli = parse(CliArgs, argv, prog=prog, description=description)
+    try:
+        return cli.to_args()
+    except ValueError as exc:
+        fail(prog, exc)
 
 
 # --------------------------------------------------------------------------------------------

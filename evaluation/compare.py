@@ -21,44 +21,53 @@ Output in ``--out DIR``:
 * ``config.json``: the resolved configuration, versions and ``config_sha256``, which every
   CSV row carries (the other files embed the config itself; PNGs in their text chunks).
 
-Jobs ``(policy, scenario, value, seed)`` run in parallel on local cores
-(``ProcessPoolExecutor``, spawn; ``--workers 1`` runs in-process) or on a Ray cluster
-(``--backend ray --ray-address HOST:PORT``; ``pip install -e .[ray]``; ``docs/ray.md``:
-Ray reruns a job whose worker died, each row is kept once). All columns but the timing ones
-(:data:`TIMING_COLUMNS`) are deterministic: the same seeds give the same table exactly,
-whatever the backend or the number of workers.
+Jobs ``(policy, scenario, value, seed)`` run in parallel on local cores (worker processes,
+spawn; ``--workers 1`` runs in-process) or on a Ray cluster (``--backend ray --ray-address
+HOST:PORT``; ``pip install -e .[ray]``; ``docs/ray.md``: Ray reruns a job whose worker died,
+each row is kept once). All columns but the timing ones (:data:`TIMING_COLUMNS`) are
+deterministic: the same seeds give the same table exactly, whatever the backend or the
+number of workers.
+
+This module is the driver (one concept: options, the plan of jobs, provenance, running the
+plan and handing its results to the report). The rooms around it: :mod:`evaluation.jobs`
+(policies and one job), :mod:`evaluation.backends` (the process pool and Ray),
+:mod:`evaluation.results` (the table's columns and result types, what the report reads) and
+:mod:`evaluation.report` (the report, written from results only).
 """
 
 from __future__ import annotations
 
-import argparse
-import contextlib
 import dataclasses
 import hashlib
 import json
 import math
-import multiprocessing
-import multiprocessing.connection
 import os
 import platform
-import re
-import signal
 import subprocess
 import sys
 import time
-import traceback
-from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
+import tyro
 
-from evaluation.cli import ArgumentParser, UsageError
+from evaluation.backends import RAY_MAX_RETRIES, _run_local, _run_ray
+from evaluation.cli import UsageError
+from evaluation.jobs import (
+    Job,
+    PolicySpec,
+    _load_agent,
+    agent_spec,
+    run_job,
+    scheme_spec,
+)
 from evaluation.results import (
     BOUND_POLICY,
     COLUMNS,
+    MYOPIC,
     ROLES,
     TIMING_COLUMNS,
     TRACE_NEUTRAL_PARAMS,
@@ -74,12 +83,18 @@ __all__ = [
     "BOUND_POLICY",
     "COLUMNS",
     "DEFAULT_SCHEMES",
+    "MYOPIC",
+    "RAY_MAX_RETRIES",
     "ROLES",
     "TIMING_COLUMNS",
     "TRACE_NEUTRAL_PARAMS",
     "Args",
+    "CliArgs",
     "Job",
+    "JobResult",
+    "Outcome",
     "PolicySpec",
+    "Sweep",
     "main",
     "parse_args",
     "run",
@@ -204,210 +219,148 @@ class Args:
         return self.workers if self.workers is not None else (os.cpu_count() or 1)
 
 
+_SEEDS = tyro.conf.create_mutex_group(required=False, title="seeds (one of)")
+
+
+@dataclass(frozen=True)
+class CliArgs:
+    """The command line of ``evaluate.py compare`` (one flag per field, its docstring the
+    help): :meth:`to_args` turns it into the :class:`Args` that :func:`run` takes."""
+
+    out: Path = Args.out
+    """output directory (created)"""
+    scenario: Annotated[tuple[str, ...], tyro.conf.arg(metavar="NAME [NAME ...]")] = Args.scenarios
+    """scenario presets or TOML/YAML files"""
+    seeds: Annotated[
+        tuple[int, ...] | None,
+        _SEEDS,
+        tyro.conf.arg(metavar="S [S ...]", help_behavior_hint="(default: 0 1 2 3 4)"),
+    ] = None
+    """episode seeds, one channel trace each, shared by every policy"""
+    n_seeds: Annotated[int | None, _SEEDS, tyro.conf.arg(metavar="N", help_behavior_hint="")] = None
+    """seeds seed0 .. seed0 + N - 1"""
+    seed0: int = 0
+    """first seed with --n-seeds"""
+    schemes: Annotated[tuple[str, ...], tyro.conf.arg(metavar="[NAME ...]")] = DEFAULT_SCHEMES
+    """scheme names"""
+    agents: Annotated[tuple[Path, ...], tyro.conf.arg(metavar="[FOLDER ...]")] = ()
+    """agent folders or their model.zip"""
+    sweep: Annotated[
+        str | None, tyro.conf.arg(metavar="PARAM=v1,v2,...", help_behavior_hint="")
+    ] = None
+    """one swept env kwarg, e.g. bandwidth_hz=1e5,2e5"""
+    overrides: Annotated[
+        tuple[str, ...],
+        tyro.conf.UseAppendAction,
+        tyro.conf.arg(name="set", metavar="KEY=VALUE"),
+    ] = ()
+    """fixed env kwarg for every run"""
+    cost_mode: Annotated[
+        str | None, tyro.conf.arg(metavar="MODE", help_behavior_hint="(default: the scenario's)")
+    ] = None
+    """cost model of every run: stationary, dynamic or simulated (quantized plants)"""
+    steps: Annotated[
+        int | None, tyro.conf.arg(metavar="N", help_behavior_hint="(default: the horizon)")
+    ] = None
+    """cycles per episode"""
+    reference: str = REFERENCE
+    """policy the gaps are measured against"""
+    workers: Annotated[
+        int | None, tyro.conf.arg(metavar="N", help_behavior_hint="(default: the CPUs)")
+    ] = None
+    """parallel jobs (1: in-process)"""
+    backend: Backend = "local"
+    """where the jobs run: local processes or a Ray cluster"""
+    ray_address: Annotated[
+        str | None, tyro.conf.arg(metavar="HOST:PORT", help_behavior_hint="(default: local)")
+    ] = None
+    """Ray cluster address (a local Ray instance if not given)"""
+    progress: bool = True
+    """show a progress bar"""
+    plots: bool = True
+    """write the PNGs"""
+    clairvoyant: Annotated[
+        bool | None,
+        tyro.conf.DisallowNone,
+        tyro.conf.arg(help_behavior_hint="(default: on in dynamic mode)"),
+    ] = None
+    """dynamic mode: the Clairvoyant schedule, its certified lower bound and each policy's
+    share of the room between myopic and the bound"""
+    mpc: Annotated[
+        tuple[int, ...] | None,
+        tyro.conf.arg(metavar="[H ...]", help_behavior_hint="(default: 2 with the bound)"),
+    ] = None
+    """dynamic mode: MPC horizons (perfect lookahead) to add as MPC-H<H> rows (--mpc alone:
+    none)"""
+
+    def to_args(self) -> Args:
+        """The checked :class:`Args` (``ValueError`` naming the flag)."""
+        from sc3env.scenario import COST_MODES
+
+        if self.n_seeds is not None:
+            if self.n_seeds < 1:
+                raise ValueError(f"--n-seeds must be >= 1, got {self.n_seeds}")
+            if self.seed0 < 0:
+                raise ValueError(f"--seed0 must be >= 0, got {self.seed0}")
+            seeds = tuple(range(self.seed0, self.seed0 + self.n_seeds))
+        elif self.seeds is not None:
+            if not self.seeds:
+                raise ValueError("argument --seeds: expected at least one argument")
+            seeds = self.seeds
+        else:
+            seeds = Args.seeds
+        if self.cost_mode is not None and self.cost_mode not in COST_MODES:
+            raise ValueError(
+                f"argument --cost-mode: invalid choice: {self.cost_mode!r} "
+                f"(choose from {', '.join(sorted(COST_MODES))})"
+            )
+        return Args(
+            out=self.out,
+            scenarios=self.scenario,
+            seeds=seeds,
+            schemes=self.schemes,
+            agents=self.agents,
+            sweep=None if self.sweep is None else Sweep.parse(self.sweep),
+            overrides=tuple(_key_value(text) for text in self.overrides),
+            cost_mode=self.cost_mode,
+            steps=self.steps,
+            reference=self.reference,
+            workers=self.workers,
+            backend=self.backend,
+            ray_address=self.ray_address,
+            progress=self.progress,
+            plots=self.plots,
+            clairvoyant=self.clairvoyant,
+            mpc=self.mpc,
+        )
+
+
 def _key_value(text: str) -> tuple[str, Any]:
     name, sep, value = text.partition("=")
     if not sep or not name.strip():
-        raise argparse.ArgumentTypeError(f"want KEY=VALUE, got {text!r}")
+        raise ValueError(f"argument --set: want KEY=VALUE, got {text!r}")
     return name.strip(), parse_value(value)
 
 
-def parse_args(argv: Sequence[str] | None = None) -> Args:
-    from sc3env.scenario import COST_MODES
+PROG = "evaluate.py compare"
+DESCRIPTION = "Run schemes and trained agents on identical channel traces and report."
 
-    p = ArgumentParser(
-        prog="evaluate.py compare",
-        description="Run schemes and trained agents on identical channel traces and report.",
-    )
-    p.add_argument("--out", type=Path, default=Args.out, help="output directory")
-    p.add_argument(
-        "--scenario", nargs="+", default=list(Args.scenarios), help="presets or scenario files"
-    )
-    seeds = p.add_mutually_exclusive_group()
-    seeds.add_argument("--seeds", type=int, nargs="+", help="episode seeds")
-    seeds.add_argument("--n-seeds", type=int, help="seeds seed0 .. seed0 + N - 1")
-    p.add_argument("--seed0", type=int, default=0, help="first seed with --n-seeds")
-    p.add_argument("--schemes", nargs="*", default=list(DEFAULT_SCHEMES), help="scheme names")
-    p.add_argument(
-        "--agents", type=Path, nargs="*", default=[], help="agent folders or their model.zip"
-    )
-    p.add_argument("--sweep", type=Sweep.parse, help="PARAM=v1,v2,... (e.g. bandwidth_hz=1e5,2e5)")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        type=_key_value,
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="fixed env kwarg for every run (repeatable)",
-    )
-    p.add_argument(
-        "--cost-mode",
-        choices=sorted(COST_MODES),
-        default=None,
-        help="cost model of every run (default: the scenario's); simulated: quantized plants",
-    )
-    p.add_argument("--steps", type=int, default=None, help="cycles per episode (default: horizon)")
-    p.add_argument("--reference", default=REFERENCE, help="policy the gaps are measured against")
-    p.add_argument("--workers", type=int, default=None, help="parallel jobs (default: CPUs)")
-    p.add_argument("--backend", choices=("local", "ray"), default="local")
-    p.add_argument("--ray-address", default=None, help="Ray cluster address (default: local)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--no-plots", action="store_true", help="skip the PNGs")
-    p.add_argument(
-        "--clairvoyant",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="dynamic mode: the Clairvoyant schedule, its certified lower bound and each "
-        "policy's share of the room between myopic and the bound (default: on in dynamic mode)",
-    )
-    p.add_argument(
-        "--mpc",
-        type=int,
-        nargs="*",
-        default=None,
-        metavar="H",
-        help="dynamic mode: MPC horizons (perfect lookahead) to add as MPC-H<H> rows "
-        f"(default: {' '.join(map(str, DEFAULT_MPC))} with the clairvoyant bound; "
-        "--mpc alone: none)",
-    )
-    ns = p.parse_args(argv)
-    if ns.n_seeds is not None:
-        if ns.n_seeds < 1:
-            p.error(f"--n-seeds must be >= 1, got {ns.n_seeds}")
-        if ns.seed0 < 0:
-            p.error(f"--seed0 must be >= 0, got {ns.seed0}")
-        seed_list = tuple(range(ns.seed0, ns.seed0 + ns.n_seeds))
-    elif ns.seeds is not None:
-        seed_list = tuple(ns.seeds)
-    else:
-        seed_list = Args.seeds
+
+def parse_args(argv: Sequence[str] | None = None) -> Args:
+    """:class:`Args` from the command line (:class:`CliArgs`); a bad argument prints one
+    line and exits 2."""
+    from evaluation.cli import fail, parse
+
+    cli = parse(CliArgs, argv, prog=PROG, description=DESCRIPTION)
     try:
-        return Args(
-            out=ns.out,
-            scenarios=tuple(ns.scenario),
-            seeds=seed_list,
-            schemes=tuple(ns.schemes),
-            agents=tuple(ns.agents),
-            sweep=ns.sweep,
-            overrides=tuple(ns.overrides),
-            cost_mode=ns.cost_mode,
-            steps=ns.steps,
-            reference=ns.reference,
-            workers=ns.workers,
-            backend=ns.backend,
-            ray_address=ns.ray_address,
-            progress=not ns.no_progress,
-            plots=not ns.no_plots,
-            clairvoyant=ns.clairvoyant,
-            mpc=None if ns.mpc is None else tuple(ns.mpc),
-        )
+        return cli.to_args()
     except ValueError as exc:
-        p.error(str(exc))
-        raise  # unreachable: p.error exits
+        fail(PROG, exc)
 
 
 # --------------------------------------------------------------------------------------------
 # Policies and jobs
 # --------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class PolicySpec:
-    """A scheme (by name) or an agent (by folder), with the env options it needs."""
-
-    name: str
-    kind: Literal["scheme", "agent"]
-    privileged: bool
-    env_options: tuple[tuple[str, Any], ...] = ()
-    path: str | None = None
-    trained_env_kwargs: tuple[tuple[str, Any], ...] = ()
-    """Agents: the env kwargs they were trained on."""
-    noncausal: bool = False
-    """Reads future channels (the dynamic mode's planning references)."""
-
-    @property
-    def role(self) -> str:
-        """``oracle`` (privileged) or ``causal`` (reads only the observation)."""
-        return "oracle" if self.privileged else "causal"
-
-
-_MPC_NAME = re.compile(r"MPC-H([1-9]\d*)")
-
-
-def _scheme_class(name: str) -> Any:
-    """The scheme class of a name: ``SCHEMES``, or ``MPC-H<h>`` for any horizon ``h``."""
-    from baselines.schemes import SCHEMES
-
-    if name in SCHEMES:
-        return SCHEMES[name]
-    if _MPC_NAME.fullmatch(name):
-        from baselines.sequential import MPC
-
-        return MPC
-    raise KeyError(name)
-
-
-def scheme_spec(name: str) -> PolicySpec:
-    from baselines.sequential import MPC, Clairvoyant
-
-    cls = _scheme_class(name)
-    return PolicySpec(
-        name=name,
-        kind="scheme",
-        privileged=bool(cls.privileged),
-        env_options=tuple(sorted(cls.env_options.items())),
-        noncausal=issubclass(cls, MPC | Clairvoyant),
-    )
-
-
-def agent_spec(path: Path, taken: set[str]) -> PolicySpec:
-    """Read an agent folder's ``config.json`` (torch is imported only by the workers)."""
-    files = ("model.zip", "policy.safetensors", "manifest.json")
-    folder = path.parent if path.name in files else path
-    if not any((folder / f).exists() for f in files[:2]):
-        raise FileNotFoundError(f"agent {folder}: no model.zip or policy.safetensors in {folder}")
-    try:
-        config = json.loads((folder / "config.json").read_text())
-    except (OSError, ValueError) as err:
-        raise UsageError(f"agent {folder}: cannot read config.json ({err})") from err
-    if not isinstance(config, dict) or not isinstance(config.get("env_kwargs", {}), dict):
-        raise UsageError(f"agent {folder}: config.json must map env_kwargs to a table")
-    env_kwargs = dict(config.get("env_kwargs", {}))
-    generic = folder.name in ("best", "final", "model", "latest") or folder.name.startswith("ckpt")
-    base = str(config.get("run_name") or folder.name) if generic else folder.name
-    algo = str(config.get("algo", "agent")).upper()
-    name = f"{algo}:{base}"
-    i = 2
-    while name in taken:
-        name, i = f"{algo}:{base}-{i}", i + 1
-    # Only the interface option follows the agent; the conditions are the comparison's.
-    options = {k: env_kwargs[k] for k in ("time_control",) if k in env_kwargs}
-    return PolicySpec(
-        name=name,
-        kind="agent",
-        privileged=False,
-        env_options=tuple(sorted(options.items())),
-        path=str(folder),
-        trained_env_kwargs=tuple(sorted(env_kwargs.items())),
-    )
-
-
-@dataclass(frozen=True)
-class Job:
-    """One episode: a policy on ``reset(seed)`` of the env built from ``env_kwargs``."""
-
-    index: int
-    policy: PolicySpec
-    scenario: str
-    param: str
-    value: Any
-    seed: int
-    env_kwargs: tuple[tuple[str, Any], ...]
-    steps: int | None
-    config_sha256: str
-    sc3env_version: str
-    cost_mode: str = ""
-    scenario_name: str = ""
-
-
 def env_kwargs_for(args: Args, scenario: str, value: Any, policy: PolicySpec) -> dict[str, Any]:
     """The env kwargs of one run: scenario, fixed overrides, sweep value, the policy's needs."""
     kw: dict[str, Any] = {"scenario": scenario, **dict(args.overrides)}
@@ -421,350 +374,6 @@ def env_kwargs_for(args: Args, scenario: str, value: Any, policy: PolicySpec) ->
         # cycles (the channel trace does not depend on the horizon).
         kw["horizon"] = args.steps
     return kw
-
-
-_AGENTS: dict[str, Any] = {}
-
-
-def _load_agent(path: str) -> Any:
-    """Load once per worker process; one torch thread per worker."""
-    if path not in _AGENTS:
-        import torch
-
-        from agents import load_agent
-
-        torch.set_num_threads(1)
-        _AGENTS[path] = load_agent(path)
-    return _AGENTS[path]
-
-
-class _TraceRecorder:
-    """Wraps a policy: records the true gains of each cycle before the policy acts."""
-
-    def __init__(self, policy: Any, env: Any) -> None:
-        self.policy = policy
-        self.core = env.unwrapped
-        self.gains: list[np.ndarray] = []
-
-    def predict(
-        self,
-        observation: np.ndarray,
-        state: Any = None,
-        episode_start: np.ndarray | None = None,
-        deterministic: bool = True,
-    ) -> tuple[np.ndarray, Any]:
-        self.gains.append(
-            np.concatenate([self.core.current_gain_ul, self.core.current_gain_dl]).astype(
-                np.float64
-            )
-        )
-        return self.policy.predict(
-            observation, state=state, episode_start=episode_start, deterministic=deterministic
-        )
-
-    def sha(self) -> str:
-        return hashlib.sha256(np.stack(self.gains).tobytes()).hexdigest()[:16]
-
-
-def _policy_factory(job: Job) -> Callable[[Any], Any]:
-    spec = job.policy
-    if spec.kind == "scheme":
-        from baselines.schemes import SCHEMES
-
-        if spec.name not in SCHEMES and _MPC_NAME.fullmatch(spec.name):
-            from baselines.sequential import MPC
-
-            h = int(spec.name[len("MPC-H") :])
-            return lambda env: MPC(env, seed=job.seed, horizon=h)
-        cls = SCHEMES[spec.name]
-        return lambda env: cls(env, seed=job.seed)
-    agent = _load_agent(str(spec.path))
-
-    def make(env: Any) -> Any:
-        want = agent.observation_shape
-        if env.observation_space.shape != want:
-            raise ValueError(
-                f"{spec.name}: observation shape {env.observation_space.shape} of "
-                f"{job.scenario} {job.param}={job.value!r} differs from the agent's {want}"
-            )
-        # A structured agent sizes its requirement floors for the cell it runs in.
-        return agent.for_env(env)
-
-    return make
-
-
-def run_job(job: Job) -> JobResult:
-    """Run one job (in a worker process, a Ray task or in-process)."""
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    from evaluation.rollout import run_episode
-
-    make = _policy_factory(job)
-    recorders: list[_TraceRecorder] = []
-
-    def make_recorded(env: Any) -> _TraceRecorder:
-        rec = _TraceRecorder(make(env), env)
-        recorders.append(rec)
-        return rec
-
-    t0 = time.perf_counter()
-    res = run_episode(make_recorded, dict(job.env_kwargs), job.seed, n_steps=job.steps)
-    wall = time.perf_counter() - t0
-    cycle_excess = res.excess_cost.sum(axis=1)
-    cycle_lqr = res.lqr_cost.sum(axis=1)
-    row = {
-        "policy": job.policy.name,
-        "kind": job.policy.kind,
-        "privileged": job.policy.privileged,
-        "scenario": job.scenario,
-        "param": job.param,
-        "value": job.value,
-        "seed": job.seed,
-        "n_loops": int(res.n_loops),
-        "steps": int(res.excess_cost.shape[0]),
-        "summed_excess_cost": res.summed_excess_cost,
-        "summed_lqr_cost": res.summed_lqr_cost,
-        "summed_lqr_floor": float((res.lqr_cost - res.excess_cost).sum(axis=1).mean()),
-        "unstable_fraction": res.unstable_fraction,
-        "p95_cycle_excess_cost": float(np.quantile(cycle_excess, 0.95)),
-        "mean_task_bits": float(res.task_bits.mean()),
-        "mean_reward": float(res.reward.mean()),
-        "decision_time_mean_s": float(res.decision_time_s.mean()),
-        "decision_time_p95_s": float(np.quantile(res.decision_time_s, 0.95)),
-        "wall_time_s": wall,
-        "trace_sha": recorders[0].sha(),
-        "config_sha256": job.config_sha256,
-        "sc3env_version": job.sc3env_version,
-        "cost_mode": job.cost_mode,
-        "scenario_name": job.scenario_name or job.scenario,
-        "role": job.policy.role,
-        "noncausal": job.policy.noncausal,
-        "bound_certified": None,
-    }
-    policy = recorders[0].policy
-    if getattr(policy, "fallbacks", None) is not None:  # MPC: cycles its program failed
-        row["mpc_fallbacks"] = int(policy.fallbacks)
-    bound = None
-    if getattr(policy, "last_bound", None) is not None:  # Clairvoyant
-        lb, plan = policy.last_bound, policy.last_plan
-        bound = {
-            "bound": float(lb.bound),
-            "cap_can_pay": bool(lb.cap_can_pay),
-            "objective": float(plan.objective) if plan is not None else None,
-            "solver_margin": float(lb.solver_margin),
-        }
-    band = res.bandwidth_ul_hz + res.bandwidth_dl_hz
-    per_loop = {
-        "excess_cost": res.excess_cost.mean(axis=0).tolist(),
-        "lqr_cost": res.lqr_cost.mean(axis=0).tolist(),
-        "unstable_fraction": (1.0 - res.stable.mean(axis=0)).tolist(),
-        "bandwidth_share": (band.mean(axis=0) / band.sum(axis=1).mean()).tolist(),
-    }
-    return JobResult(
-        index=job.index,
-        row=row,
-        per_loop=per_loop,
-        cycle_excess=cycle_excess,
-        cycle_lqr=cycle_lqr,
-        bandwidth_ul_hz=res.bandwidth_ul_hz,
-        bandwidth_dl_hz=res.bandwidth_dl_hz,
-        stable=res.stable.astype(bool),
-        cpu_hz=res.cpu_hz,
-        bound=bound,
-    )
-
-
-# --------------------------------------------------------------------------------------------
-# Backends
-# --------------------------------------------------------------------------------------------
-def _worker_init() -> None:
-    os.environ["OMP_NUM_THREADS"] = "1"
-    os.environ["MKL_NUM_THREADS"] = "1"
-
-
-_PR_SET_PDEATHSIG = 1
-
-
-def _die_with_parent(parent_pid: int) -> None:
-    """Have the kernel SIGKILL this worker when the parent dies (Linux ``prctl``), so a
-    SIGKILL of compare leaves no orphans; the loop in :func:`_worker_main` also checks
-    ``os.getppid()`` (other systems, and a parent that died before the ``prctl``)."""
-    if sys.platform.startswith("linux"):
-        try:
-            import ctypes
-
-            libc = ctypes.CDLL(None, use_errno=True)
-            libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
-        except (OSError, AttributeError):
-            pass
-    if os.getppid() != parent_pid:
-        os._exit(0)
-
-
-def _worker_main(conn: Any, parent_pid: int) -> None:
-    """A local worker: run the jobs the parent sends on ``conn`` until it sends ``None``.
-
-    Ctrl-C goes to the whole process group: workers ignore it and the parent, which keeps
-    the finished results, terminates them."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    _worker_init()
-    _die_with_parent(parent_pid)
-    while True:
-        if not conn.poll(1.0):
-            if os.getppid() != parent_pid:
-                return
-            continue
-        try:
-            job = conn.recv()
-        except (EOFError, OSError):
-            return
-        if job is None:
-            return
-        try:
-            conn.send(("ok", run_job(job)))
-        except Exception as exc:
-            conn.send(("error", f"{type(exc).__name__}: {exc}", traceback.format_exc()))
-
-
-def _job_failed(job: Job, what: str) -> RuntimeError:
-    return RuntimeError(
-        f"job failed: {job.policy.name} on {job.scenario} {job.param}={job.value!r} "
-        f"seed {job.seed}: {what}"
-    )
-
-
-def _run_local(jobs: Sequence[Job], workers: int, bar: Any) -> tuple[list[JobResult], bool]:
-    """Run the jobs; returns the finished results and whether Ctrl-C cut the run short."""
-    out: list[JobResult] = []
-    if workers == 1 or len(jobs) == 1:
-        try:
-            for job in jobs:
-                out.append(run_job(job))
-                bar.update()
-        except KeyboardInterrupt:
-            return out, True
-        return out, False
-    ctx = multiprocessing.get_context("spawn")
-    procs: list[Any] = []
-    conns: list[Any] = []
-    # Workers start with SIGINT blocked (the mask survives exec): a Ctrl-C during their
-    # start-up neither kills them with a traceback nor is lost for the parent (it stays
-    # pending here until unblocked).
-    old_mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-    try:
-        for _ in range(min(workers, len(jobs))):
-            parent_conn, child_conn = ctx.Pipe()
-            proc = ctx.Process(target=_worker_main, args=(child_conn, os.getpid()), daemon=True)
-            proc.start()
-            child_conn.close()
-            procs.append(proc)
-            conns.append(parent_conn)
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, old_mask)
-    queue = deque(jobs)
-    busy: dict[Any, Job] = {}
-    interrupted = False
-    try:
-        for conn in conns:
-            if queue:
-                busy[conn] = queue.popleft()
-                conn.send(busy[conn])
-        sentinels = {p.sentinel: conn for p, conn in zip(procs, conns, strict=True)}
-        while busy:
-            ready = multiprocessing.connection.wait([*busy, *sentinels])
-            for item in ready:
-                if item in sentinels:  # a worker exited: fatal if it died on a job
-                    conn = sentinels.pop(item)
-                    if conn in busy and not conn.poll():
-                        raise _job_failed(busy[conn], "the worker process died")
-                    continue
-                if item not in busy:
-                    continue
-                job = busy.pop(item)
-                try:
-                    msg = item.recv()
-                except (EOFError, OSError):
-                    raise _job_failed(job, "the worker process died") from None
-                if msg[0] != "ok":
-                    raise _job_failed(job, f"{msg[1]}\n{msg[2]}")
-                out.append(msg[1])
-                bar.update()
-                if queue:
-                    busy[item] = queue.popleft()
-                    item.send(busy[item])
-    except KeyboardInterrupt:
-        interrupted = True
-    finally:
-        if busy or interrupted:  # Ctrl-C or a failed job: stop the others now
-            for proc in procs:
-                proc.terminate()
-        else:
-            for conn in conns:
-                with contextlib.suppress(OSError):
-                    conn.send(None)
-        for proc in procs:
-            proc.join(timeout=5)
-            if proc.is_alive():
-                proc.kill()
-                proc.join()
-        for conn in conns:
-            conn.close()
-    return out, interrupted
-
-
-RAY_MAX_RETRIES = 3
-"""How many times Ray reruns a job whose worker died (a node lost, the process killed, out
-of memory) before the comparison fails; a job that raises is not rerun (it would again)."""
-
-
-def _ray_run_job(job: Job, agent_files: bytes | None = None) -> JobResult:
-    """A Ray task: :func:`run_job`, an agent read from the folder shipped with the job (the
-    nodes of a cluster need not share a filesystem)."""
-    if agent_files is not None and job.policy.path is not None:
-        from evaluation.ray_cluster import materialized
-
-        local = materialized(agent_files, Path(job.policy.path).name)
-        job = dataclasses.replace(job, policy=dataclasses.replace(job.policy, path=str(local)))
-    return run_job(job)
-
-
-def _run_ray(jobs: Sequence[Job], args: Args, bar: Any) -> tuple[list[JobResult], bool]:
-    """The jobs as Ray tasks (one CPU each; Ray reruns one whose worker died, up to
-    :data:`RAY_MAX_RETRIES` times); each job's result is kept once, whatever the retries."""
-    from evaluation.ray_cluster import connected, pack_folder
-
-    num_cpus = args.n_workers if args.ray_address is None else None
-    with connected(args.ray_address, num_cpus) as ray:
-        remote = ray.remote(num_cpus=1, max_retries=RAY_MAX_RETRIES, retry_exceptions=False)(
-            _ray_run_job
-        )
-        agents = {
-            job.policy.path: ray.put(pack_folder(Path(job.policy.path), top_level_only=True))
-            for job in jobs
-            if job.policy.kind == "agent" and job.policy.path is not None
-        }
-        pending = {remote.remote(job, agents.get(job.policy.path)): job for job in jobs}
-        out: list[JobResult] = []
-        seen: set[int] = set()
-        try:
-            while pending:
-                done, _ = ray.wait(list(pending), num_returns=1)
-                for ref in done:
-                    job = pending.pop(ref)
-                    try:
-                        result = ray.get(ref)
-                    except Exception as exc:
-                        raise _job_failed(job, str(exc)) from exc
-                    if result.index != job.index or result.index in seen:
-                        raise _job_failed(job, f"Ray returned job {result.index} twice")
-                    seen.add(result.index)
-                    out.append(result)
-                    bar.update()
-        except KeyboardInterrupt:
-            return out, True
-        finally:
-            for ref in pending:  # Ctrl-C or a failed job: stop the others now
-                ray.cancel(ref, force=True)
-    return out, False
 
 
 # --------------------------------------------------------------------------------------------
@@ -1042,7 +651,7 @@ def run(args: Args) -> Outcome:
     desc = f"compare ({args.backend}, {args.n_workers} workers)"
     with tqdm(total=len(jobs), desc=desc, unit="run", disable=not args.progress) as bar:
         if args.backend == "ray":
-            results, interrupted = _run_ray(jobs, args, bar)
+            results, interrupted = _run_ray(jobs, args.ray_address, args.n_workers, bar)
         else:
             results, interrupted = _run_local(jobs, args.n_workers, bar)
     if interrupted and not results:

@@ -17,10 +17,12 @@ import csv
 import itertools
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
+import tyro
 
 from evaluation.rollout import run_episode
 
@@ -61,12 +63,16 @@ def run(
     statistics: str = "estimated",
     env_overrides: dict[str, Any] | None = None,
     channel_models: Sequence[str] = DEFAULT_CHANNEL_MODELS,
+    agents: Sequence[str | Path] = (),
 ) -> dict[str, Any]:
     """Run the study and write its CSVs and PNG into ``out_dir``; returns the summary rows.
 
     ``statistics`` is passed to the causal schemes (``"estimated"`` or ``"known"``);
     ``env_overrides`` (e.g. ``{"horizon": 50}``) to every env; ``channel_models`` are the
     small-scale backends (``"gauss_markov"``, ``"tdl"``), each a row of its own.
+    ``agents``: trained-agent folders, each a row named by its folder (run with the
+    observation options it was trained with, e.g. ``csi_history``: they never change the
+    channel, so the rows stay paired with the schemes').
     """
     from baselines.schemes import SCHEMES
     from sc3env.channel import CHANNEL_MODELS
@@ -85,6 +91,16 @@ def run(
     for d in delays:
         if isinstance(d, bool) or not isinstance(d, int | np.integer) or not 0 <= d <= 16:
             raise ValueError(f"delays must be integers in [0, 16], got {d!r}")
+    policies: list[tuple[str, Any, dict[str, Any]]] = []
+    for name in schemes:
+        cls = SCHEMES[name]
+        kw = {} if cls.privileged else {"statistics": statistics}
+        policies.append((name, lambda env, cls=cls, kw=kw: cls(env, **kw), {}))
+    for folder in agents:
+        policies.append(_agent_policy(Path(folder)))
+    names = [p[0] for p in policies]
+    if len(set(names)) != len(names):
+        raise ValueError(f"policy names must be distinct, got {names}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rows: list[dict[str, Any]] = []
@@ -97,15 +113,9 @@ def run(
             **(env_overrides or {}),
             "channel_model": model,
         }
-        for name in schemes:
-            cls = SCHEMES[name]
-            kw = {} if cls.privileged else {"statistics": statistics}
-
-            def make(env: Any, cls: Any = cls, kw: dict = kw) -> Any:
-                return cls(env, **kw)
-
+        for name, make, options in policies:
             for seed in seeds:
-                res = run_episode(make, env_kwargs, int(seed))
+                res = run_episode(make, {**env_kwargs, **options}, int(seed))
                 rows.append(
                     {
                         "channel_model": model,
@@ -120,7 +130,7 @@ def run(
         writer = csv.DictWriter(fh, fieldnames=ROW_FIELDS)
         writer.writeheader()
         writer.writerows(rows)
-    summary = _summarize(rows, schemes, speeds, delays, channel_models)
+    summary = _summarize(rows, names, speeds, delays, channel_models)
     with open(out / "csi_study_summary.csv", "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=list(summary[0]))
         writer.writeheader()
@@ -128,7 +138,7 @@ def run(
     _plot(
         out / "csi_study.png",
         summary,
-        schemes,
+        names,
         speeds,
         scenario,
         statistics,
@@ -136,6 +146,23 @@ def run(
         channel_models,
     )
     return {"rows": rows, "summary": summary}
+
+
+OBSERVATION_OPTIONS = ("csi_history", "csi_age_feature")
+"""Env options an agent brings along: they shape its observation, never the channel."""
+
+
+def _agent_policy(folder: Path) -> tuple[str, Any, dict[str, Any]]:
+    """``(name, make_policy, env options)`` of a trained-agent folder."""
+    import json
+
+    from agents import load_agent
+
+    config = json.loads((folder / "config.json").read_text())
+    trained = dict(config.get("env_kwargs", {}))
+    options = {k: trained[k] for k in OBSERVATION_OPTIONS if k in trained}
+    agent = load_agent(folder)
+    return f"agent:{folder.name}", lambda env: agent.for_env(env), options
 
 
 def _summarize(
@@ -223,29 +250,44 @@ def _plot(
     plt.close(fig)
 
 
+@dataclass(frozen=True)
+class CliArgs:
+    """The command line of ``evaluate.py csi`` (one flag per field, its docstring the help)."""
+
+    out: str
+    """output folder"""
+    scenario: str = "default"
+    """preset name or scenario file"""
+    seed0: int = 3_000_000
+    """first held-out seed"""
+    n_seeds: int = 5
+    """number of seeds"""
+    delays: str = ",".join(map(str, DEFAULT_DELAYS))
+    """CSI delays, comma separated"""
+    speeds: str = ",".join(map(str, DEFAULT_SPEEDS))
+    """speeds, m/s, comma separated"""
+    schemes: tuple[str, ...] = tuple(DEFAULT_SCHEMES)
+    """scheme names"""
+    statistics: Literal["estimated", "known"] = "estimated"
+    """causal channel statistics: estimated from the trace, or known"""
+    agents: tuple[str, ...] = ()
+    """trained-agent folders (a row each)"""
+    horizon: Annotated[int | None, tyro.conf.arg(metavar="INT")] = None
+    """cycles per episode"""
+    channel_models: str = ",".join(DEFAULT_CHANNEL_MODELS)
+    """small-scale backends, a row each: gauss_markov,tdl (tdl: the sionna extra)"""
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """``python evaluate.py csi --out DIR [--n-seeds 5] [--horizon 200] ...``."""
-    from evaluation.cli import ArgumentParser
+    from evaluation.cli import parse
 
-    p = ArgumentParser(
+    a = parse(
+        CliArgs,
+        argv,
         prog="evaluate.py csi",
         description="Value of CSI: summed excess cost vs CSI delay at several speeds.",
     )
-    p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--scenario", default="default", help="preset name or scenario file")
-    p.add_argument("--seed0", type=int, default=3_000_000, help="first held-out seed")
-    p.add_argument("--n-seeds", type=int, default=5, help="number of seeds")
-    p.add_argument("--delays", default=",".join(map(str, DEFAULT_DELAYS)), help="CSI delays")
-    p.add_argument("--speeds", default=",".join(map(str, DEFAULT_SPEEDS)), help="speeds, m/s")
-    p.add_argument("--schemes", nargs="*", default=list(DEFAULT_SCHEMES), help="scheme names")
-    p.add_argument("--statistics", default="estimated", choices=("estimated", "known"))
-    p.add_argument("--horizon", type=int, default=None, help="cycles per episode")
-    p.add_argument(
-        "--channel-models",
-        default=",".join(DEFAULT_CHANNEL_MODELS),
-        help="small-scale backends, a row each: gauss_markov,tdl (tdl: the sionna extra)",
-    )
-    a = p.parse_args(argv)
     if a.n_seeds < 1 or a.seed0 < 0:
         raise ValueError("--n-seeds must be >= 1 and --seed0 >= 0")
     if a.horizon is not None and a.horizon < 1:
@@ -256,10 +298,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         seeds=range(a.seed0, a.seed0 + a.n_seeds),
         delays=[int(d) for d in a.delays.split(",") if d.strip()],
         speeds=[float(v) for v in a.speeds.split(",") if v.strip()],
-        schemes=a.schemes,
+        schemes=list(a.schemes),
         statistics=a.statistics,
         env_overrides=None if a.horizon is None else {"horizon": a.horizon},
         channel_models=[m.strip() for m in a.channel_models.split(",") if m.strip()],
+        agents=list(a.agents),
     )
     print(f"Value-of-CSI study written to {a.out} (csi_study.csv, csi_study_summary.csv, .png)")
     return 0

@@ -1,5 +1,7 @@
 """Reproduce the paper's Figs. 2-4 and the numbers it quotes (``evaluate.py paper --out DIR``).
 
+One concept (hence its size): the paper's figures and numbers.
+
 Writes to ``DIR``:
 
 * ``fig2_lqr_vs_bandwidth.{png,csv}``: LQR cost against the available bandwidth ``B_max``
@@ -25,22 +27,23 @@ import sys
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
+import tyro
 from scipy.optimize import brentq
 
 from baselines.optimal import loop_snr_coefficients, optimal_allocation_sweep
 from baselines.p3 import solve_p3
 from baselines.static5g import static_5g_batch
 from baselines.sumrate import sum_rate_sweep
-from evaluation.cli import ArgumentParser
+from evaluation.cli import fail, parse
 from evaluation.plotting import pyplot as _plt
 from sc3env.config import LoopConfig
 from sc3env.cycle import Allocation
 from sc3env.provenance import package_versions as _package_versions
 
-__all__ = ["Args", "level_task_bits", "main", "parse_args", "run"]
+__all__ = ["Args", "CliArgs", "level_task_bits", "main", "parse_args", "run"]
 
 LEVEL = 1.2
 """The contour the paper discusses in Fig. 4."""
@@ -73,32 +76,57 @@ class Args:
             raise ValueError(f"d0_bits must be finite and >= 0, got {self.d0_bits}")
 
 
-def parse_args(argv: Sequence[str] | None = None) -> Args:
-    p = ArgumentParser(
-        prog="evaluate.py paper", description="Reproduce the paper's Figs. 2-4 and numbers."
-    )
-    p.add_argument("--out", type=Path, required=True, help="output directory")
-    p.add_argument("--fig2-points", type=int, default=None, help=f"default {Args.fig2_points}")
-    p.add_argument("--fig4-points", type=int, default=None, help=f"default {Args.fig4_points}")
-    p.add_argument("--d0-bits", type=float, default=Args.d0_bits)
-    p.add_argument(
-        "--coarse", action="store_true", help="coarse grids (41 points) for a quick check"
-    )
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    ns = p.parse_args(argv)
-    if ns.coarse and (ns.fig2_points is not None or ns.fig4_points is not None):
-        p.error("--coarse sets the grids to 41 points: give it or --fig2-points/--fig4-points")
-    coarse = 41 if ns.coarse else None
-    try:
+@dataclass(frozen=True)
+class CliArgs:
+    """The command line of ``evaluate.py paper`` (one flag per field, its docstring the
+    help): :meth:`to_args` turns it into :class:`Args`."""
+
+    out: Path
+    """output directory (created)"""
+    fig2_points: Annotated[
+        int | None, tyro.conf.arg(metavar="INT", help_behavior_hint="(default: 241)")
+    ] = None
+    """bandwidths in Fig. 2 (log-spaced, 1 kHz to 10 MHz)"""
+    fig4_points: Annotated[
+        int | None, tyro.conf.arg(metavar="INT", help_behavior_hint="(default: 241)")
+    ] = None
+    """grid points per axis in Fig. 4"""
+    d0_bits: float = Args.d0_bits
+    """disparity bound ``D0`` of the sum-rate scheme"""
+    coarse: bool = False
+    """coarse grids (41 points) for a quick check"""
+    progress: bool = True
+    """show a progress bar"""
+
+    def to_args(self) -> Args:
+        """The checked :class:`Args` (``ValueError`` naming the flag)."""
+        if self.coarse and (self.fig2_points is not None or self.fig4_points is not None):
+            raise ValueError(
+                "--coarse sets the grids to 41 points: give it or --fig2-points/--fig4-points"
+            )
+        coarse = 41 if self.coarse else None
+        fig2 = Args.fig2_points if self.fig2_points is None else self.fig2_points
+        fig4 = Args.fig4_points if self.fig4_points is None else self.fig4_points
         return Args(
-            out=ns.out,
-            fig2_points=coarse or (Args.fig2_points if ns.fig2_points is None else ns.fig2_points),
-            fig4_points=coarse or (Args.fig4_points if ns.fig4_points is None else ns.fig4_points),
-            d0_bits=ns.d0_bits,
-            progress=not ns.no_progress,
+            out=self.out,
+            fig2_points=coarse or fig2,
+            fig4_points=coarse or fig4,
+            d0_bits=self.d0_bits,
+            progress=self.progress,
         )
+
+
+def parse_args(argv: Sequence[str] | None = None) -> Args:
+    """:class:`Args` from the command line (:class:`CliArgs`); a bad argument prints one
+    line and exits 2."""
+    prog = "evaluate.py paper"
+    cli = parse(
+        CliArgs, argv, prog=prog, description="Reproduce the paper's Figs. 2-4 and numbers."
+    )
+    try:
+        return cli.to_args()
     except ValueError as exc:
-        p.error(str(exc))
+        fail(prog, exc)
 
 
 # --------------------------------------------------------------------------------------------

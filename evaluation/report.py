@@ -1,5 +1,7 @@
 """Files of ``evaluate.py compare``: tables, paired statistics, the markdown report, plots.
 
+One concept (hence its size): the comparison report, written from :mod:`evaluation.results` only.
+
 Statistics are over seeds (one channel trace each, shared by all policies): the mean of each
 run's summed cost with a 95% interval computed in log space (:func:`positive_ci`: it stays
 positive, as the cost does, where a plain t-interval would reach below zero with few seeds);
@@ -680,7 +682,7 @@ def _scenario_label(scenario: str, outcome: Outcome) -> str:
 COST_MODE_TEXT = {
     "stationary": "the paper's bound (eq. (9)) on each cycle's task bits",
     "dynamic": "the entropy-power recursion (the cost depends on earlier cycles)",
-    "simulated": "simulated quantized control loops (`sc3env/plant_sim.py`), measured",
+    "simulated": "simulated quantized control loops (`sc3env/plant_sim/`), measured",
 }
 
 

@@ -24,10 +24,12 @@ import json
 import math
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
+import tyro
 from scipy import stats
 
 from baselines.schemes import JointOptimal
@@ -275,22 +277,39 @@ def run(
     return summary
 
 
+@dataclass(frozen=True)
+class CliArgs:
+    """The command line of ``evaluate.py sequential`` (one flag per field, its docstring the
+    help)."""
+
+    out: str
+    """output folder"""
+    scenario: str = "vehicular"
+    """preset name or scenario file"""
+    seed0: int = 3_000_000
+    """first held-out seed"""
+    n_seeds: int = 5
+    """number of seeds"""
+    horizons: str = "2,5"
+    """MPC horizons, comma separated"""
+    agents: tuple[str, ...] = ()
+    """trained-agent folders"""
+    n_steps: Annotated[
+        int | None, tyro.conf.arg(metavar="INT", help_behavior_hint="(default: horizon)")
+    ] = None
+    """cycles per episode"""
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """``python evaluate.py sequential --out DIR [--scenario vehicular] ...``."""
-    from evaluation.cli import ArgumentParser
+    from evaluation.cli import parse
 
-    p = ArgumentParser(
+    a = parse(
+        CliArgs,
+        argv,
         prog="evaluate.py sequential",
         description="Dynamic mode: myopic JointOptimal, MPC and the clairvoyant bound.",
     )
-    p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--scenario", default="vehicular", help="preset name or scenario file")
-    p.add_argument("--seed0", type=int, default=3_000_000, help="first held-out seed")
-    p.add_argument("--n-seeds", type=int, default=5, help="number of seeds")
-    p.add_argument("--horizons", default="2,5", help="MPC horizons, comma separated")
-    p.add_argument("--agents", nargs="*", default=[], help="trained-agent folders")
-    p.add_argument("--n-steps", type=int, default=None, help="cycles (default: horizon)")
-    a = p.parse_args(argv)
     if a.n_seeds < 1 or a.seed0 < 0:
         raise ValueError("--n-seeds must be >= 1 and --seed0 >= 0")
     horizons = [int(h) for h in a.horizons.split(",") if h.strip()]
@@ -299,7 +318,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         a.scenario,
         range(a.seed0, a.seed0 + a.n_seeds),
         horizons=horizons,
-        agents=a.agents,
+        agents=list(a.agents),
         n_steps=a.n_steps,
     )
     print(f"Planning table written to {a.out} (summary.md, results.csv, sequential.png)")

@@ -11,15 +11,16 @@ CLI: ``python -m evaluation.shared_policy --out results/shared_policy``.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import math
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
+import tyro
 
 from agents.shared import load_shared_agent
 from baselines.schemes import JointOptimal, PerLoopOptimal
@@ -295,17 +296,40 @@ def plot_learning_curve(agent_dir: str | Path, path: str | Path | None = None) -
     return out
 
 
+@dataclass(frozen=True)
+class CliArgs:
+    """The command line of ``evaluate.py shared-policy`` (one flag per field, its docstring
+    the help)."""
+
+    out: str
+    """output folder"""
+    agent: str = str(DEFAULT_AGENT)
+    """the shared agent's folder"""
+    ks: str = ",".join(map(str, DEFAULT_KS))
+    """numbers of loops K to score, comma separated"""
+    seed0: int = DEFAULT_SEEDS[0]
+    """first held-out seed"""
+    n_seeds: int = len(DEFAULT_SEEDS)
+    """number of seeds"""
+    bandwidths: str = ",".join(f"{b:g}" for b in DEFAULT_SWEEP)
+    """bandwidths of the sweep, Hz, comma separated"""
+    sweep_k: int = 4
+    """K of the bandwidth sweep"""
+    n_steps: Annotated[
+        int | None, tyro.conf.arg(metavar="INT", help_behavior_hint="(default: horizon)")
+    ] = None
+    """cycles per episode"""
+
+
 def main(argv: Sequence[str] | None = None) -> None:
-    p = argparse.ArgumentParser(description="Score the shared policy against JointOptimal.")
-    p.add_argument("--out", required=True)
-    p.add_argument("--agent", default=str(DEFAULT_AGENT))
-    p.add_argument("--ks", default=",".join(map(str, DEFAULT_KS)))
-    p.add_argument("--seed0", type=int, default=DEFAULT_SEEDS[0])
-    p.add_argument("--n-seeds", type=int, default=len(DEFAULT_SEEDS))
-    p.add_argument("--bandwidths", default=",".join(f"{b:g}" for b in DEFAULT_SWEEP))
-    p.add_argument("--sweep-k", type=int, default=4)
-    p.add_argument("--n-steps", type=int, default=None)
-    args = p.parse_args(argv)
+    from evaluation.cli import parse
+
+    args = parse(
+        CliArgs,
+        argv,
+        prog="evaluate.py shared-policy",
+        description="Score the shared policy against JointOptimal.",
+    )
     ks = [int(x) for x in args.ks.split(",") if x]
     bws = [float(x) for x in args.bandwidths.split(",") if x]
     res = run(

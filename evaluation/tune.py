@@ -1,5 +1,7 @@
 """Training trials on Ray Tune: ``train.py --tune-seeds 0 1 2 --tune-grid learning_rate=1e-4,3e-4``.
 
+One concept (hence its size): training trials on Ray Tune.
+
 Each trial is one ordinary ``train.py`` run (its own SB3 model, held-out evaluation,
 ``best/``, ``checkpoints/``, ``config.json``, ``results.json``), one per seed and grid point
 (the product: ``param_space`` of ``tune.grid_search`` over the seeds and each grid key), run

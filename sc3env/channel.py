@@ -1,5 +1,7 @@
 """Time-varying channels of K loops (and of N envs), as pure vectorized processes.
 
+One concept (hence its size): the channel processes, pure functions over arrays of links.
+
 See ``docs/model.md`` ("Time-varying channels") and ``docs/channels.md``. Each loop has
 two links, the UL (sensor -> computing center) and the DL (computing center -> actuator);
 the computing center sits at the origin. A link's linear power gain in a cycle is

@@ -161,8 +161,9 @@ class MultiLoopEnv(gym.Env[np.ndarray, np.ndarray]):
     ``tr(Sigma S)``. ``cost_mode="stationary"``: the paper's bound per cycle, capped at
     ``P_k = unstable_penalty * lqr_scale_k`` (default 100): an unstable loop-cycle costs
     ``P_k`` and has ``info["stable"] = False``. ``cost_mode="dynamic"``: the entropy-power
-    recursion of the note's section 4, from ``N_0 = N(v)``, its state capped at
-    ``(1 + unstable_penalty) N(v)`` (flag ``info["entropy_capped"]``).
+    recursion of ``docs/model.md`` ("Time-varying channels, dynamic cost"), from ``N_0 =
+    N(v)``, its state capped at ``(1 + unstable_penalty) N(v)`` (flag
+    ``info["entropy_capped"]``).
 
     Units: the reward is minus the *mean* excess per loop of one cycle. Reports
     (``evaluate.py compare``, column ``summed_excess_cost``) and TensorBoard's

@@ -1,5 +1,7 @@
 """Validated multi-loop scenarios: K SC³ loops (virtual users) in one cell, units in names.
 
+One concept (hence its size): the validated scenario, its presets and its files.
+
 A :class:`Scenario` holds the loops (each a :class:`~sc3env.config.LoopConfig` with its own
 plant numbers, cycle, ``rho``, ``alpha``, powers and distances) and the cell: its total
 bandwidth, the computing center's CPU (per loop or a shared pool), the channel model

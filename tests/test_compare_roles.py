@@ -167,12 +167,14 @@ def test_crn_verified_across_csi_delay(delay_sweep):
 def test_crn_violation_across_csi_delay_is_reported(tmp_path, monkeypatch):
     """Traces that differ between delays (as the old dB-noise bug made them) are caught,
     although every policy agrees within each delay."""
-    real = compare._TraceRecorder.sha
+    from evaluation import jobs
+
+    real = jobs._TraceRecorder.sha
 
     def sha(self) -> str:
         return real(self) + f"-d{self.core.scenario.csi_delay}"
 
-    monkeypatch.setattr(compare._TraceRecorder, "sha", sha)
+    monkeypatch.setattr(jobs._TraceRecorder, "sha", sha)
     args = tiny(
         tmp_path,
         schemes=("JointOptimal", "CertaintyEquivalent"),

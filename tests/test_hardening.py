@@ -307,7 +307,9 @@ def test_every_report_names_its_cost_mode(tmp_path):
 
 def test_nan_never_reaches_the_json(tmp_path, monkeypatch):
     """A non-finite number in a row is written as null, never as bare NaN."""
-    real = compare.run_job
+    from evaluation import backends
+
+    real = backends.run_job
 
     def with_nan(job):
         res = real(job)
@@ -315,7 +317,7 @@ def test_nan_never_reaches_the_json(tmp_path, monkeypatch):
         res.per_loop["excess_cost"][0] = math.inf
         return res
 
-    monkeypatch.setattr(compare, "run_job", with_nan)
+    monkeypatch.setattr(backends, "run_job", with_nan)
     compare.run(small(tmp_path / "o", plots=False))
     data = strict_json((tmp_path / "o" / "results.json").read_text())
     assert data["rows"][0]["p95_cycle_excess_cost"] is None

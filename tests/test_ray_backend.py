@@ -33,7 +33,7 @@ import pytest
 ray = pytest.importorskip("ray")  # in the dev extra: `make test` installs it
 
 import evaluate  # noqa: E402
-from evaluation import compare  # noqa: E402
+from evaluation import backends, compare  # noqa: E402
 from evaluation.compare import TIMING_COLUMNS, Args, Sweep  # noqa: E402
 from evaluation.ray_cluster import pack_folder, unpack_folder  # noqa: E402
 
@@ -218,10 +218,10 @@ def test_ray_cli_table_is_bitwise_the_local_one(head: Head, tmp_path: Path) -> N
 
 
 def _flaky(marks: Path, kill: frozenset[int], always: bool = False):
-    """``compare._ray_run_job``, but the jobs in ``kill`` SIGKILL their own worker on their
+    """``backends._ray_run_job``, but the jobs in ``kill`` SIGKILL their own worker on their
     first attempt (every attempt with ``always``). Each attempt leaves a file in ``marks``.
     A nested function: Ray ships it by value to the workers."""
-    real = compare._ray_run_job
+    real = backends._ray_run_job
 
     def run(job, agent_files=None):
         attempt = sum(1 for _ in marks.glob(f"{job.index}.*"))
@@ -239,7 +239,7 @@ def test_killed_worker_is_retried_and_counted_once(
     marks = tmp_path / "marks"
     marks.mkdir()
     kill = frozenset({1, 6})  # a Static5G job at the first value, a JointOptimal one at the second
-    monkeypatch.setattr(compare, "_ray_run_job", _flaky(marks, kill))
+    monkeypatch.setattr(backends, "_ray_run_job", _flaky(marks, kill))
     outcome = compare.run(_args(tmp_path / "out", backend="ray", ray_address=head.address))
     assert not ray.is_initialized()  # the connection is closed after the run
     attempts = Counter(int(p.name.split(".")[0]) for p in marks.iterdir())
@@ -252,8 +252,8 @@ def test_killed_worker_is_retried_and_counted_once(
     assert _rows(tmp_path / "out" / "results.csv") == _rows(local / "results.csv")
 
     # A job whose worker dies on every attempt fails the run after Ray's retries.
-    monkeypatch.setattr(compare, "RAY_MAX_RETRIES", 1)
-    monkeypatch.setattr(compare, "_ray_run_job", _flaky(marks, frozenset({0}), always=True))
+    monkeypatch.setattr(backends, "RAY_MAX_RETRIES", 1)
+    monkeypatch.setattr(backends, "_ray_run_job", _flaky(marks, frozenset({0}), always=True))
     shutil.rmtree(marks)
     marks.mkdir()
     one = {"schemes": ("JointOptimal",), "seeds": (0,), "sweep": None}

@@ -181,3 +181,29 @@ def test_structure_flag_reaches_config_agent_and_resume(out: Path) -> None:
     )
     resumed = _run(out, "res2", "--timesteps", "256", "--resume", str(ckpt), "--vec-env", "dummy")
     assert load_agent(resumed).structure is not None
+
+
+def test_resume_keeps_the_runs_scoring_settings() -> None:
+    """A resumed run is written beside and scored like the run it continues unless the
+    command line names another setting (before, the defaults silently replaced them)."""
+    prev = {
+        "args": {
+            "out": "elsewhere",
+            "baselines": ["JointOptimal", "EqualShare"],
+            "eval_seeds": [11],
+            "test_seeds": [5, 6],
+            "eval_steps": 3,
+            "eval_freq": 7,
+            "checkpoint_freq": 0,
+        }
+    }
+    argv = ["--resume", "somewhere", "--timesteps", "10"]
+    new = train.inherit_run_settings(train.parse_args(argv), train.explicit_flags(argv), prev)
+    assert str(new.out) == "elsewhere" and tuple(new.baselines) == ("JointOptimal", "EqualShare")
+    assert tuple(new.eval_seeds) == (11,) and tuple(new.test_seeds) == (5, 6)
+    assert (new.eval_steps, new.eval_freq, new.checkpoint_freq) == (3, 7, 0)
+    argv = [*argv, "--test-seeds", "8", "9"]
+    new = train.inherit_run_settings(train.parse_args(argv), train.explicit_flags(argv), prev)
+    assert tuple(new.test_seeds) == (8, 9) and tuple(new.eval_seeds) == (11,)
+    fresh = train.parse_args(["--timesteps", "10"])
+    assert train.inherit_run_settings(fresh, set(), {}) is fresh
