@@ -40,7 +40,7 @@ run: $(VENV)/.installed-base
 	@echo "Delayed-CSI comparison (causal schemes vs the oracle) written to $(OUT)/compare_delay1"
 	$(PY) evaluate.py shared-policy --out $(OUT)/shared_policy --n-seeds 5 --n-steps 100
 	@echo "Shared policy at K = 4..32 written to $(OUT)/shared_policy"
-	$(PY) evaluate.py sequential --out $(OUT)/sequential --scenario vehicular --n-seeds 2 --n-steps 100 \
+	$(PY) evaluate.py sequential --out $(OUT)/sequential --scenario vehicular --n-seeds 2 --n-steps 60 \
 		--agents agents/trained/ppo_vehicular_dynamic
 	@echo "Planning table (myopic, MPC, clairvoyant bound) written to $(OUT)/sequential"
 
