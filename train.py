@@ -320,21 +320,10 @@ class _Stop:
         raise KeyboardInterrupt
 
 
-def _finite(value: Any) -> Any:
-    """``value`` with every NaN/inf float replaced by ``None``: results stay valid JSON."""
-    import math
-
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_finite(v) for v in value]
-    return value
-
-
 def _json(value: Any) -> str:
-    return json.dumps(_finite(value), indent=2, default=str, allow_nan=False)
+    from evaluation.outputs import json_safe
+
+    return json.dumps(json_safe(value), indent=2, allow_nan=False)
 
 
 def _check_env(env_kwargs: dict[str, Any]) -> None:
@@ -780,9 +769,10 @@ def build_model(state: RunState) -> None:
 def run_config(state: RunState, **extra: Any) -> dict[str, Any]:
     """The run's ``config.json`` now (strict JSON: NaN/inf become null)."""
     from agents.factory import ENV_ID
+    from evaluation.outputs import json_safe
 
     args, setup = state.args, state.setup
-    return _finite(
+    return json_safe(
         {
             "run_name": state.run_name,
             "algo": setup.algo,

@@ -17,11 +17,15 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import ctypes.util
+import math
 import os
 import shutil
 import tempfile
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
+
+import numpy as np
 
 __all__ = ["staged", "swap_into_place"]
 
@@ -99,3 +103,22 @@ def staged(out: Path, owned: Callable[[str], bool]) -> Iterator[Path]:
     except BaseException:
         shutil.rmtree(stage, ignore_errors=True)
         raise
+
+
+def json_safe(value: Any) -> Any:
+    """``value`` as plain JSON data: NaN and infinities become ``None`` (bare ``NaN`` is not
+    JSON), numpy scalars and arrays Python numbers and lists, tuples lists, dict keys
+    strings, anything else its ``str``."""
+    if isinstance(value, float | np.floating):
+        return float(value) if math.isfinite(value) else None
+    if isinstance(value, np.integer | np.bool_):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return json_safe(value.tolist())
+    if isinstance(value, dict):
+        return {str(k): json_safe(x) for k, x in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(x) for x in value]
+    if isinstance(value, str | int | bool) or value is None:
+        return value
+    return str(value)

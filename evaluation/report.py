@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from scipy import stats
 
-from evaluation.outputs import staged
+from evaluation.outputs import json_safe, staged
 from evaluation.plotting import pyplot as _plt
 from evaluation.results import BOUND_POLICY, COLUMNS, MYOPIC, TRACE_NEUTRAL_PARAMS
 
@@ -107,23 +107,7 @@ def positive_ci(x: Sequence[float], level: float = 0.95) -> tuple[float, float, 
 
 def dumps_json(obj: Any, indent: int | None = 1) -> str:
     """Strict JSON: NaN and infinities become ``null`` (bare ``NaN`` is not JSON)."""
-
-    def clean(v: Any) -> Any:
-        if isinstance(v, float | np.floating):
-            return float(v) if math.isfinite(v) else None
-        if isinstance(v, np.integer | np.bool_):
-            return v.item()
-        if isinstance(v, np.ndarray):
-            return clean(v.tolist())
-        if isinstance(v, dict):
-            return {str(k): clean(x) for k, x in v.items()}
-        if isinstance(v, list | tuple):
-            return [clean(x) for x in v]
-        if isinstance(v, str | int | bool) or v is None:
-            return v
-        return str(v)
-
-    return json.dumps(clean(obj), indent=indent, allow_nan=False)
+    return json.dumps(json_safe(obj), indent=indent, allow_nan=False)
 
 
 def paired_gap(cost: Sequence[float], ref: Sequence[float]) -> tuple[float, float]:

@@ -61,6 +61,7 @@ from pathlib import Path
 from typing import Any
 
 from evaluation.cli import UsageError, one_line
+from evaluation.outputs import json_safe
 from sc3env.provenance import package_versions
 
 __all__ = [
@@ -332,16 +333,6 @@ def _trainable(config: dict[str, Any], plan: _Plan) -> None:
 
 
 # -- the driver ------------------------------------------------------------------------------
-def _finite(value: Any) -> Any:
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_finite(v) for v in value]
-    return value
-
-
 def _gap(value: Any) -> float | None:
     return float(value) if isinstance(value, int | float) and math.isfinite(value) else None
 
@@ -637,7 +628,7 @@ def run_tune(
         "wall_s": round(time.time() - started, 1),
         "versions": package_versions(),
     }
-    text = json.dumps(_finite(report), indent=2, allow_nan=False)
+    text = json.dumps(json_safe(report), indent=2, allow_nan=False)
     (tune_dir / "tune.json").write_text(text + "\n")
     (tune_dir / "tune.md").write_text(_markdown(report))
     if args.verbose:
