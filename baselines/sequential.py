@@ -85,6 +85,19 @@ _LN2 = float(np.log(2.0))
 
 
 # -- the problem ---------------------------------------------------------------------------
+_PER_LOOP_FIELDS = (
+    "rho",
+    "alpha_cycles_per_bit",
+    "cycle_s",
+    "cpu_hz",
+    "n_state",
+    "log2_det_a",
+    "weight",
+)
+"""The per-loop ``(K,)`` fields of :class:`SequentialProblem` (validated alike, shared by
+every window of a problem)."""
+
+
 @dataclass(frozen=True, eq=False)
 class SequentialProblem:
     """A window of ``T`` cycles of one cell with known channels (arrays ``(T, K)`` / ``(K,)``).
@@ -123,16 +136,7 @@ class SequentialProblem:
             raise ValueError("SNR coefficients c_ul_hz, c_dl_hz must be finite and > 0")
         object.__setattr__(self, "c_ul_hz", c_u)
         object.__setattr__(self, "c_dl_hz", c_d)
-        for name in (
-            "rho",
-            "alpha_cycles_per_bit",
-            "cycle_s",
-            "cpu_hz",
-            "n_state",
-            "log2_det_a",
-            "weight",
-            "entropy_ratio0",
-        ):
+        for name in (*_PER_LOOP_FIELDS, "entropy_ratio0"):
             v = np.asarray(getattr(self, name), dtype=float).reshape(-1)
             if v.shape != (k,) or not np.all(np.isfinite(v)):
                 raise ValueError(f"{name} must be {k} finite values, got {v.tolist()}")
@@ -168,20 +172,8 @@ class SequentialProblem:
         )
 
     def _loop_fields(self) -> dict[str, Any]:
-        return {
-            name: getattr(self, name)
-            for name in (
-                "rho",
-                "alpha_cycles_per_bit",
-                "cycle_s",
-                "cpu_hz",
-                "n_state",
-                "log2_det_a",
-                "weight",
-                "bandwidth_hz",
-                "unstable_penalty",
-            )
-        }
+        names = (*_PER_LOOP_FIELDS, "bandwidth_hz", "unstable_penalty")
+        return {name: getattr(self, name) for name in names}
 
     @classmethod
     def from_loops(
