@@ -72,7 +72,7 @@ from typing import Annotated, Any
 import tyro
 import yaml
 
-from sc3env.provenance import package_versions
+from sc3env.provenance import git_commit, package_versions
 
 ENV_SHORT = "MultiLoop-v0"
 
@@ -264,24 +264,6 @@ def validate(args: Args) -> None:
 
 
 # -- the run -------------------------------------------------------------------------------
-def git_commit() -> str:
-    import subprocess
-
-    try:
-        root = Path(__file__).resolve().parent
-        head = subprocess.run(
-            ["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True
-        )
-        dirty = subprocess.run(
-            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-            capture_output=True,
-            text=True,
-        )
-        return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
-    except OSError:
-        return "unknown"
-
-
 def _resume_folder(path: str) -> Path:
     """A checkpoint folder, a file in it (``model.zip``, ``manifest.json``, ...), or a run
     folder (its newest checkpoint, else its final model)."""
@@ -331,7 +313,7 @@ def _check_env(env_kwargs: dict[str, Any]) -> None:
     import gymnasium as gym
 
     import sc3env  # noqa: F401
-    from agents.factory import ENV_ID
+    from sc3env import ENV_ID
 
     scenario = str(env_kwargs.get("scenario", ""))
     try:
@@ -493,13 +475,9 @@ def resolve_setup(args: Args, given: set[str]) -> Setup:
     """The algorithm, env kwargs, hyperparameters and seed of the run (the checkpoint's on
     ``--resume``, where a differing flag is refused), checked before any work: the env,
     the structure and the algorithm's kwargs must hold."""
-    from agents.factory import (
-        AgentFormatError,
-        apply_overrides,
-        load_hyperparams,
-        read_agent_record,
-        resolve_algo_kwargs,
-    )
+    from agents.factory import apply_overrides, load_hyperparams, resolve_algo_kwargs
+    from agents.loading import read_agent_record
+    from agents.storage import AgentFormatError
 
     resume_from: Path | None = _resume_folder(args.resume) if args.resume else None
     previous: dict[str, Any] = {}
@@ -688,14 +666,9 @@ def build_model(state: RunState) -> None:
     from stable_baselines3.common.vec_env import VecNormalize
 
     from agents.callbacks import REPLAY_BUFFER, load_replay_buffer_npz, read_eval_csv
-    from agents.factory import (
-        ALGOS,
-        load_policy_weights,
-        load_training_state,
-        make_model,
-        resolve_algo_kwargs,
-        restore_normalization,
-    )
+    from agents.factory import ALGOS, make_model, resolve_algo_kwargs
+    from agents.loading import load_policy_weights, load_training_state
+    from agents.storage import restore_normalization
 
     args, setup = state.args, state.setup
     algo, hyper, seed, resume_from = setup.algo, setup.hyper, setup.seed, setup.resume_from
@@ -768,8 +741,8 @@ def build_model(state: RunState) -> None:
 
 def run_config(state: RunState, **extra: Any) -> dict[str, Any]:
     """The run's ``config.json`` now (strict JSON: NaN/inf become null)."""
-    from agents.factory import ENV_ID
     from evaluation.outputs import json_safe
+    from sc3env import ENV_ID
 
     args, setup = state.args, state.setup
     return json_safe(
@@ -788,7 +761,7 @@ def run_config(state: RunState, **extra: Any) -> dict[str, Any]:
             "command": state.command,
             "cwd": os.getcwd(),
             "versions": package_versions(),
-            "git_commit": git_commit(),
+            "git_commit": git_commit(mark_dirty=True),
             "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count()},
             "resumed_from": str(setup.resume_from) if setup.resume_from else None,
             "baselines_eval": state.baselines,
@@ -825,7 +798,7 @@ def make_callback(state: RunState, stop: _Stop) -> None:
 def save_interrupted(state: RunState, stop: _Stop, phase: str) -> int:
     """Ctrl-C/SIGTERM in ``phase``: a checkpoint and the run's model labelled
     ``interrupted`` (not interrupted again while saving); exit status 130."""
-    from agents.factory import atomic_write_text, save_agent
+    from agents.storage import atomic_write_text, save_agent
 
     model, results = state.model, state.results
     if stop.main_thread:
@@ -881,7 +854,7 @@ def score_on_test_seeds(state: RunState, train_s: float, started: float) -> None
         relative_gap,
         scheme_costs,
     )
-    from agents.factory import load_agent
+    from agents.loading import load_agent
 
     args, callback, model = state.args, state.callback, state.model
     env_kwargs = state.setup.env_kwargs
@@ -923,7 +896,7 @@ def write_results(state: RunState, train_s: float) -> None:
     """The complete run: the agent and ``config.json``, ``learning_curve.png`` and
     ``results.json``; one summary line if verbose."""
     from agents.callbacks import REFERENCE, plot_learning_curve
-    from agents.factory import atomic_write_text, save_agent
+    from agents.storage import atomic_write_text, save_agent
 
     results, model, run_dir = state.results, state.model, state.run_dir
     state.status["status"] = "complete"

@@ -20,9 +20,7 @@ import dataclasses
 import hashlib
 import io
 import json
-import os
 import shutil
-import tempfile
 import time
 import warnings
 from collections.abc import Callable, Sequence
@@ -34,13 +32,9 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
-from agents.factory import (
-    TrainedAgent,
-    atomic_dir,
-    atomic_write_text,
-    save_agent,
-    save_agent_atomic,
-)
+from agents.loading import TrainedAgent
+from agents.storage import save_agent, save_agent_atomic
+from sc3env.files import atomic_dir, atomic_write_bytes, atomic_write_text
 from sc3env.rollout import run_episode
 
 __all__ = [
@@ -127,7 +121,7 @@ def scheme_cache_key(
     import gymnasium as gym
 
     import sc3env  # noqa: F401  (registers the env)
-    from agents.factory import ENV_ID
+    from sc3env import ENV_ID
     from sc3env.provenance import package_versions
 
     env = gym.make(ENV_ID, **env_kwargs)
@@ -333,12 +327,7 @@ def plot_learning_curve(
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
     data = buf.getvalue()
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "wb") as fh:
-        fh.write(data)
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, path)
+    atomic_write_bytes(path, lambda tmp: Path(tmp).write_bytes(data))
 
 
 class HeldOutEval(BaseCallback):

@@ -1,5 +1,5 @@
 """Convert an old pickle-based agent folder (SB3 ``model.zip`` + ``vecnormalize.pkl``) to the
-safe format of :func:`agents.factory.save_agent`, and record reference actions.
+safe format of :func:`agents.storage.save_agent`, and record reference actions.
 
 ``python -m agents.convert FOLDER [--n-check 10000] [--drop-pickles]``
 
@@ -22,14 +22,9 @@ import gymnasium as gym
 import numpy as np
 import tyro
 
-from agents.factory import (
-    ENV_ID,
-    TrainedAgent,
-    _trusted_load,
-    load_agent,
-    save_agent,
-    write_manifest,
-)
+from agents.loading import TrainedAgent, _trusted_load, load_agent
+from agents.storage import save_agent, write_manifest
+from sc3env import ENV_ID
 
 REFERENCE_ACTIONS = "reference_actions.npz"
 

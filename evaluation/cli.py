@@ -108,6 +108,16 @@ def parse(
     return value
 
 
+def seed_range(n_seeds: int, seed0: int) -> range:
+    """The seeds ``seed0 .. seed0 + n_seeds - 1`` of ``--n-seeds``/``--seed0`` (``ValueError``
+    naming the flag)."""
+    if n_seeds < 1:
+        raise ValueError(f"--n-seeds must be >= 1, got {n_seeds}")
+    if seed0 < 0:
+        raise ValueError(f"--seed0 must be >= 0, got {seed0}")
+    return range(seed0, seed0 + n_seeds)
+
+
 _ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
 _BOX = str.maketrans("", "", "╭╮╰╯│┃")
 

@@ -43,7 +43,6 @@ import json
 import math
 import os
 import platform
-import subprocess
 import sys
 import time
 from collections.abc import Sequence
@@ -55,7 +54,7 @@ import numpy as np
 import tyro
 
 from evaluation.backends import RAY_MAX_RETRIES, _run_local, _run_ray
-from evaluation.cli import UsageError
+from evaluation.cli import UsageError, seed_range
 from evaluation.jobs import (
     Job,
     PolicySpec,
@@ -77,7 +76,7 @@ from evaluation.results import (
     Sweep,
     parse_value,
 )
-from sc3env.provenance import package_versions
+from sc3env.provenance import git_state, package_versions
 
 __all__ = [
     "BOUND_POLICY",
@@ -298,11 +297,7 @@ class CliArgs:
         from sc3env.scenario import COST_MODES
 
         if self.n_seeds is not None:
-            if self.n_seeds < 1:
-                raise ValueError(f"--n-seeds must be >= 1, got {self.n_seeds}")
-            if self.seed0 < 0:
-                raise ValueError(f"--seed0 must be >= 0, got {self.seed0}")
-            seeds = tuple(range(self.seed0, self.seed0 + self.n_seeds))
+            seeds = tuple(seed_range(self.n_seeds, self.seed0))
         elif self.seeds is not None:
             if not self.seeds:
                 raise ValueError("argument --seeds: expected at least one argument")
@@ -379,28 +374,6 @@ def env_kwargs_for(args: Args, scenario: str, value: Any, policy: PolicySpec) ->
 # --------------------------------------------------------------------------------------------
 # Provenance
 # --------------------------------------------------------------------------------------------
-def _git_state() -> dict[str, Any]:
-    root = Path(__file__).resolve().parents[1]
-    try:
-        head = subprocess.run(
-            ["git", "-C", str(root), "rev-parse", "HEAD"],
-            capture_output=True,
-            text=True,
-            timeout=10,
-            check=True,
-        ).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-            capture_output=True,
-            text=True,
-            timeout=10,
-            check=True,
-        ).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return {"commit": None, "dirty": None}
-    return {"commit": head, "dirty": bool(dirty)}
-
-
 def _jsonable(obj: Any) -> Any:
     if isinstance(obj, Path):
         return str(obj)
@@ -664,7 +637,7 @@ def run(args: Args) -> Outcome:
     full_config = {
         **plan.config,
         "config_sha256": plan.sha,
-        "git": _git_state(),
+        "git": git_state(),
         "command": "python evaluate.py compare " + " ".join(sys.argv[2:])
         if len(sys.argv) > 1 and sys.argv[1] == "compare"
         else None,

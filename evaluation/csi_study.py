@@ -280,7 +280,7 @@ class CliArgs:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python evaluate.py csi --out DIR [--n-seeds 5] [--horizon 200] ...``."""
-    from evaluation.cli import parse
+    from evaluation.cli import parse, seed_range
 
     a = parse(
         CliArgs,
@@ -288,14 +288,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         prog="evaluate.py csi",
         description="Value of CSI: summed excess cost vs CSI delay at several speeds.",
     )
-    if a.n_seeds < 1 or a.seed0 < 0:
-        raise ValueError("--n-seeds must be >= 1 and --seed0 >= 0")
+    seeds = seed_range(a.n_seeds, a.seed0)
     if a.horizon is not None and a.horizon < 1:
         raise ValueError(f"--horizon must be >= 1, got {a.horizon}")
     run(
         a.out,
         scenario=a.scenario,
-        seeds=range(a.seed0, a.seed0 + a.n_seeds),
+        seeds=seeds,
         delays=[int(d) for d in a.delays.split(",") if d.strip()],
         speeds=[float(v) for v in a.speeds.split(",") if v.strip()],
         schemes=list(a.schemes),

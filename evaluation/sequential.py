@@ -302,7 +302,7 @@ class CliArgs:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python evaluate.py sequential --out DIR [--scenario vehicular] ...``."""
-    from evaluation.cli import parse
+    from evaluation.cli import parse, seed_range
 
     a = parse(
         CliArgs,
@@ -310,13 +310,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         prog="evaluate.py sequential",
         description="Dynamic mode: myopic JointOptimal, MPC and the clairvoyant bound.",
     )
-    if a.n_seeds < 1 or a.seed0 < 0:
-        raise ValueError("--n-seeds must be >= 1 and --seed0 >= 0")
+    seeds = seed_range(a.n_seeds, a.seed0)
     horizons = [int(h) for h in a.horizons.split(",") if h.strip()]
     run(
         a.out,
         a.scenario,
-        range(a.seed0, a.seed0 + a.n_seeds),
+        seeds,
         horizons=horizons,
         agents=list(a.agents),
         n_steps=a.n_steps,

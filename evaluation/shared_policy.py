@@ -322,7 +322,7 @@ class CliArgs:
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    from evaluation.cli import parse
+    from evaluation.cli import parse, seed_range
 
     args = parse(
         CliArgs,
@@ -336,7 +336,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         args.out,
         agent_dir=args.agent,
         ks=ks,
-        seeds=range(args.seed0, args.seed0 + args.n_seeds),
+        seeds=seed_range(args.n_seeds, args.seed0),
         sweep_k=args.sweep_k,
         bandwidths=bws,
         n_steps=args.n_steps,

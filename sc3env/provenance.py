@@ -7,7 +7,7 @@ import subprocess
 from importlib import metadata
 from pathlib import Path
 
-__all__ = ["PACKAGES", "git_commit", "package_versions"]
+__all__ = ["PACKAGES", "git_commit", "git_state", "package_versions"]
 
 PACKAGES = (
     "sc3env",
@@ -24,18 +24,35 @@ PACKAGES = (
 )
 
 
-def git_commit() -> str:
-    """The repository's HEAD commit, or ``"unknown"`` outside a git checkout."""
-    try:
+def git_state() -> dict[str, str | bool | None]:
+    """``{"commit": HEAD, "dirty": tracked files changed}`` of the checkout this package runs
+    from; both ``None`` outside a git checkout (or without git)."""
+    root = Path(__file__).resolve().parent
+
+    def git(*args: str) -> str:
         return subprocess.run(
-            ["git", "rev-parse", "HEAD"],
+            ["git", "-C", str(root), *args],
             capture_output=True,
             text=True,
+            timeout=10,
             check=True,
-            cwd=Path(__file__).resolve().parent,
         ).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
+
+    try:
+        head = git("rev-parse", "HEAD")
+        dirty = git("status", "--porcelain", "--untracked-files=no")
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": None, "dirty": None}
+    return {"commit": head, "dirty": bool(dirty)}
+
+
+def git_commit(*, mark_dirty: bool = False) -> str:
+    """The HEAD commit (``"unknown"`` outside a git checkout); ``mark_dirty``: with
+    ``"+dirty"`` appended when tracked files differ from it."""
+    state = git_state()
+    if state["commit"] is None:
         return "unknown"
+    return str(state["commit"]) + ("+dirty" if mark_dirty and state["dirty"] else "")
 
 
 def package_versions(packages: tuple[str, ...] = PACKAGES) -> dict[str, str]:

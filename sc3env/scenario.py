@@ -80,7 +80,7 @@ LOOP_FIELDS: tuple[str, ...] = (
 )
 """Per-loop :class:`LoopConfig` fields that overrides may set (a scalar broadcasts to all
 loops, a length-K sequence sets each). ``loop_cpu_hz`` sets each loop's ``cpu_hz``; the
-loops' ``bandwidth_hz`` is always the cell's (see :attr:`Scenario.effective_loops`)."""
+loops' ``bandwidth_hz`` is always the cell's (:class:`Scenario` checks it)."""
 
 # Distance factors applied, copy by copy, when n_loops cycles a preset's loop templates:
 # copy c of template k sits at DISTANCE_FACTORS[c % 4] times the template's distances.
@@ -128,7 +128,7 @@ class Scenario:
     """
 
     loops: tuple[LoopConfig, ...]
-    """The loops (virtual users); their ``bandwidth_hz`` field is ignored (the cell's is)."""
+    """The loops (virtual users); each one's ``bandwidth_hz`` must equal the cell's."""
     bandwidth_hz: float = 200e3
     """Cell (or SC³ slice) bandwidth shared by all loops' UL and DL (Hz)."""
     cpu_mode: str = "per_loop"
@@ -205,6 +205,16 @@ class Scenario:
             raise ValueError(f"loops must hold 1 to 1024 loops, got {len(loops)}")
         object.__setattr__(self, "loops", loops)
         _number("bandwidth_hz", self.bandwidth_hz, 1.0, 1e12)
+        # One home for B_max: a loop's bandwidth_hz is the cell's (replace/resize/files
+        # fill it in), so no consumer can read a stale per-loop value.
+        for k, lp in enumerate(loops):
+            if lp.bandwidth_hz != self.bandwidth_hz:
+                raise ValueError(
+                    f"loops[{k}].bandwidth_hz = {lp.bandwidth_hz!r} Hz disagrees with the "
+                    f"cell's bandwidth_hz = {self.bandwidth_hz!r} Hz: a loop's bandwidth is "
+                    "the cell's B_max (set them equal, or build the scenario with "
+                    "Scenario.replace or a scenario file, which fill it in)"
+                )
         _choice("cpu_mode", self.cpu_mode, CPU_MODES)
         _number("cpu_hz", self.cpu_hz, 1.0, 1e15)
         _choice("path_loss_model", self.path_loss_model, PATH_LOSS_MODELS)
@@ -269,16 +279,14 @@ class Scenario:
 
     @functools.cached_property
     def effective_loops(self) -> tuple[LoopConfig, ...]:
-        """The loops as the cell sees them: ``bandwidth_hz`` set to the cell's (the most a
-        loop can get) and, with a shared CPU, ``cpu_hz`` set to the pool's. An outside
-        allocator can pass these straight to :mod:`sc3env.cycle`."""
-        changes: dict[str, Any] = {"bandwidth_hz": float(self.bandwidth_hz)}
-        if self.cpu_shared:
-            changes["cpu_hz"] = float(self.cpu_hz)
-        return tuple(
-            lp if all(getattr(lp, k) == v for k, v in changes.items()) else lp.replace(**changes)
-            for lp in self.loops
-        )
+        """The loops as the cell sees them: with a shared CPU, ``cpu_hz`` set to the pool's
+        (the most a loop can get; a loop's own ``cpu_hz`` is its CPU in ``per_loop`` mode).
+        Their ``bandwidth_hz`` is the cell's already. An outside allocator can pass these
+        straight to :mod:`sc3env.cycle`."""
+        if not self.cpu_shared:
+            return self.loops
+        f = float(self.cpu_hz)
+        return tuple(lp if lp.cpu_hz == f else lp.replace(cpu_hz=f) for lp in self.loops)
 
     def loop_array(self, field: str) -> np.ndarray:
         """``(K,)`` float array of one per-loop field of :attr:`effective_loops`."""
@@ -300,8 +308,11 @@ class Scenario:
                 n_loops,
                 scale_resources="bandwidth_hz" not in changes and "cpu_hz" not in changes,
             )
+        if "bandwidth_hz" in changes:
+            out = out._with_bandwidth(changes.pop("bandwidth_hz"))
         if "loops" in changes:
-            out = dataclasses.replace(out, loops=_as_loops(changes.pop("loops")))
+            loops = _as_loops(changes.pop("loops"), bandwidth_hz=out.bandwidth_hz)
+            out = dataclasses.replace(out, loops=loops)
         loop_changes = {k: changes.pop(k) for k in list(changes) if k in LOOP_FIELDS}
         if "loop_cpu_hz" in changes:
             loop_changes["cpu_hz"] = changes.pop("loop_cpu_hz")
@@ -315,6 +326,16 @@ class Scenario:
                 f"loop_cpu_hz, {', '.join(LOOP_FIELDS)}, {', '.join(sorted(cell))}"
             )
         return dataclasses.replace(out, **changes) if changes else out
+
+    def _with_bandwidth(self, bandwidth_hz: Any) -> Scenario:
+        """This scenario with the cell's ``B_max`` (and so every loop's) set to
+        ``bandwidth_hz`` (validated)."""
+        _number("bandwidth_hz", bandwidth_hz, 1.0, 1e12)
+        bw = float(bandwidth_hz)
+        loops = tuple(
+            lp if lp.bandwidth_hz == bw else lp.replace(bandwidth_hz=bw) for lp in self.loops
+        )
+        return dataclasses.replace(self, loops=loops, bandwidth_hz=bw)
 
     def resize(self, n_loops: int, *, scale_resources: bool = True) -> Scenario:
         """``n_loops`` loops cycling this scenario's loops as templates, deterministically.
@@ -341,11 +362,8 @@ class Scenario:
             loops.append(base)
         scale = n_loops / t if scale_resources else 1.0
         return dataclasses.replace(
-            self,
-            loops=tuple(loops),
-            bandwidth_hz=self.bandwidth_hz * scale,
-            cpu_hz=self.cpu_hz * scale,
-        )
+            self, loops=tuple(loops), cpu_hz=self.cpu_hz * scale
+        )._with_bandwidth(self.bandwidth_hz * scale)
 
     @classmethod
     def from_name(cls, name: str, /, **overrides: Any) -> Scenario:
@@ -377,9 +395,13 @@ class Scenario:
         try:
             if "loops" in data and "n_loops" in data:
                 raise ValueError("give either loops or n_loops, not both")
+            start = cls.from_name(preset)
             if "loops" in data:
-                data["loops"] = _as_loops(data["loops"], path.parent, f"scenario file {path}: ")
-            base = cls.from_name(preset).replace(**data)
+                bw = data.get("bandwidth_hz", start.bandwidth_hz)
+                data["loops"] = _as_loops(
+                    data["loops"], path.parent, f"scenario file {path}: ", bandwidth_hz=bw
+                )
+            base = start.replace(**data)
         except ValueError as err:  # name the file: the message names the loop and field
             raise ValueError(f"scenario file {path}: {err}") from err
         return base.replace(**overrides)
@@ -537,7 +559,15 @@ def _loop_from_table(
     return LoopConfig.paper(**fields)
 
 
-def _as_loops(value: Any, base_dir: Path | None = None, source: str = "") -> tuple[LoopConfig, ...]:
+def _as_loops(
+    value: Any,
+    base_dir: Path | None = None,
+    source: str = "",
+    *,
+    bandwidth_hz: Any = None,
+) -> tuple[LoopConfig, ...]:
+    """LoopConfigs from LoopConfigs or tables; a table without ``bandwidth_hz`` gets the
+    cell's ``bandwidth_hz`` (a LoopConfig is kept as given: :class:`Scenario` checks it)."""
     if isinstance(value, LoopConfig | Mapping):
         value = [value]
     if not isinstance(value, Sequence) or isinstance(value, str) or not value:
@@ -549,6 +579,8 @@ def _as_loops(value: Any, base_dir: Path | None = None, source: str = "") -> tup
         if isinstance(item, LoopConfig):
             out.append(item)
         elif isinstance(item, Mapping):
+            if bandwidth_hz is not None and "bandwidth_hz" not in item:
+                item = {**item, "bandwidth_hz": bandwidth_hz}
             try:
                 out.append(_loop_from_table(item, i, base_dir, source))
             except ValueError as err:
@@ -691,8 +723,7 @@ def _vehicular() -> Scenario:
     recursion itself. Measured on 8 held-out seeds (``docs/sequential.md``): the
     clairvoyant bound is 7.7% below the myopic optimum (paired, ±2.8%, on the 7 seeds where
     it is certified tight), against 0.9% in ``default``."""
-    return dataclasses.replace(
-        _default(),
+    return _default().replace(
         bandwidth_hz=100e3,
         speed_m_per_s=10.0,
         cost_mode="dynamic",

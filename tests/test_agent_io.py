@@ -15,15 +15,11 @@ import numpy as np
 import pytest
 import torch
 
-import agents.factory as factory
+import agents.storage as storage
+import sc3env.files as files
 from agents import load_agent, make_model, make_vec_env, save_agent
-from agents.factory import (
-    AgentFormatError,
-    load_training_state,
-    read_agent_record,
-    save_agent_atomic,
-    write_manifest,
-)
+from agents.loading import load_training_state, read_agent_record
+from agents.storage import AgentFormatError, save_agent_atomic, write_manifest
 
 ROOT = Path(__file__).resolve().parents[1]
 EK = {"scenario": "default"}
@@ -189,7 +185,7 @@ def test_planted_training_state_is_refused(saved, tmp_path: Path) -> None:
     agent = load_agent(folder)
     with pytest.raises(AgentFormatError, match=r"training_state\.pt: refused"):
         load_training_state(agent.model, folder)
-    assert not marker.exists() and record["format"] == factory.AGENT_FORMAT
+    assert not marker.exists() and record["format"] == storage.AGENT_FORMAT
 
 
 def test_missing_normalization_statistics_raise_naming_the_file(saved, tmp_path: Path) -> None:
@@ -215,14 +211,15 @@ def test_missing_normalization_statistics_raise_naming_the_file(saved, tmp_path:
 def test_an_interrupted_save_is_never_loaded(saved, tmp_path: Path, monkeypatch) -> None:
     folder = _copy(saved[0], tmp_path / "a")
     model, venv, config = _trained(seed=5, steps=48)
-    real = factory._atomic_write_bytes
+    real = files.atomic_write_bytes
 
     def dies_at_config(path: Path, write):
         if path.name == "config.json":
             raise KeyboardInterrupt  # the kill, after the new weights were written
         return real(path, write)
 
-    monkeypatch.setattr(factory, "_atomic_write_bytes", dies_at_config)
+    # Text files go through sc3env.files.atomic_write_text, which calls this by its module name.
+    monkeypatch.setattr(files, "atomic_write_bytes", dies_at_config)
     with pytest.raises(KeyboardInterrupt):
         save_agent(folder, model, config, venv)
     # The folder now mixes two saves: refused, naming the file that does not match.

@@ -115,9 +115,40 @@ def test_n_loops_cycles_templates_deterministically() -> None:
     assert s.loops[4].distance_ul_m == pytest.approx(0.7 * base.loops[0].distance_ul_m)
     assert s == Scenario.from_name("default", n_loops=10)
     small = Scenario.from_name("default", n_loops=2)
-    assert small.loops == base.loops[:2]
+    assert small.loops == tuple(
+        lp.replace(bandwidth_hz=small.bandwidth_hz) for lp in base.loops[:2]
+    )
     # An explicit bandwidth is kept as given.
     assert Scenario.from_name("default", n_loops=8, bandwidth_hz=1e5).bandwidth_hz == 1e5
+
+
+def test_bandwidth_has_one_home(tmp_path) -> None:
+    # A loop's bandwidth is the cell's B_max: a disagreeing loop value is refused, naming both.
+    with pytest.raises(
+        ValueError,
+        match=r"loops\[0\]\.bandwidth_hz = 1000000\.0 Hz .* cell's bandwidth_hz = 200000\.0",
+    ):
+        Scenario(loops=(LoopConfig(bandwidth_hz=1e6),), bandwidth_hz=2e5)
+    assert Scenario(loops=(LoopConfig(bandwidth_hz=2e5),), bandwidth_hz=2e5).bandwidth_hz == 2e5
+    # Every way of building one keeps the loops on the cell's value.
+    for s in (
+        Scenario.from_name("dense"),
+        Scenario.from_name("vehicular"),
+        Scenario.from_name("default", bandwidth_hz=3e4, n_loops=6),
+        Scenario.from_name("paper", loops=[{"rho": 0.02}], bandwidth_hz=5e5),
+    ):
+        assert {lp.bandwidth_hz for lp in s.loops} == {s.bandwidth_hz}
+        assert s.effective_loops[0].bandwidth_hz == s.bandwidth_hz
+    with pytest.raises(ValueError, match=r"loops\[0\]\.bandwidth_hz"):
+        Scenario.from_name("default").replace(loops=[LoopConfig(bandwidth_hz=1e6)])
+    f = tmp_path / "cell.toml"
+    f.write_text("bandwidth_hz = 3e5\n[[loops]]\nrho = 0.02\nn_state = 10\nlog2_det_a = 5.0\n")
+    assert Scenario.load(f).loops[0].bandwidth_hz == 3e5
+    f.write_text(
+        "bandwidth_hz = 3e5\n[[loops]]\nbandwidth_hz = 1e6\nn_state = 10\nlog2_det_a = 5.0\n"
+    )
+    with pytest.raises(ValueError, match=r"cell\.toml.*bandwidth_hz = 1000000\.0 Hz disagrees"):
+        Scenario.load(f)
 
 
 def test_loops_from_dicts_and_objects() -> None:

@@ -42,7 +42,7 @@ def test_shipped_agent_acts_on_its_env(folder: Path) -> None:
 @pytest.mark.parametrize("folder", SHIPPED, ids=lambda p: p.name)
 def test_shipped_agent_is_in_the_safe_format(folder: Path) -> None:
     # Loading reads JSON and safetensors only: no pickle ships with the agent's safe files.
-    from agents.factory import AGENT_FORMAT, SAFE_FILES, verify_manifest
+    from agents.storage import AGENT_FORMAT, SAFE_FILES, verify_manifest
 
     manifest = verify_manifest(folder, SAFE_FILES)
     assert manifest["format"] == AGENT_FORMAT
