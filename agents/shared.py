@@ -1,5 +1,8 @@
 """One parameter-shared PPO policy for every loop of a cell, whatever K.
 
+One concept (hence its size): the shared policy, its per-loop map, the vectorized env that
+trains it, the loaded agent and its training loop.
+
 The policy sees **one loop's features plus a cell summary** (never the other loops'
 features, never K-sized inputs) and emits **one value per loop**: the loop's share logit.
 The same weights then serve K = 2 or K = 1024. It reuses the requirement structure of

@@ -41,7 +41,7 @@ from baselines.p3 import solve_p3
 from baselines.schemes import SCHEMES, CellState, JointOptimal, _cores, allocation_action
 from sc3env.channel import ChannelParams
 from sc3env.env import GAIN_SPAN_DB, MAX_CSI_DELAY
-from sc3env.link import rate_bps
+from sc3env.link import rate_bps, snr_coefficient_hz
 
 __all__ = [
     "CausalScheme",
@@ -148,8 +148,9 @@ class _LoopCosts:
         self.comp = self.alpha / (self.rho * tile(cpu))
         self.n = tile(arr("n_state"))
         self.a = tile(arr("log2_det_a"))
-        self.snr_u = tile(arr("power_ul_w") / arr("noise_w_per_hz"))
-        self.snr_d = tile(arr("power_dl_w") / arr("noise_w_per_hz"))
+        # P / N0: c = g P / N0 (sc3env.link.snr_coefficient_hz at unit gain).
+        self.snr_u = tile(snr_coefficient_hz(arr("power_ul_w"), 1.0, arr("noise_w_per_hz")))
+        self.snr_d = tile(snr_coefficient_hz(arr("power_dl_w"), 1.0, arr("noise_w_per_hz")))
         self.penalty = np.asarray(state.penalty, dtype=float).reshape(-1)
         self.dynamic = state.cost_mode == "dynamic"
         if self.dynamic:

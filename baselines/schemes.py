@@ -37,6 +37,7 @@ from baselines.p3 import solve_p3
 from baselines.static5g import STATIC_TIME_FRACTIONS
 from baselines.sumrate import sum_rate_batch
 from sc3env.config import LoopConfig
+from sc3env.link import snr_coefficient_hz
 
 __all__ = [
     "SCHEMES",
@@ -215,8 +216,8 @@ def _equal_share(state: CellState) -> tuple[np.ndarray, np.ndarray]:
 def _snr(state: CellState) -> tuple[np.ndarray, np.ndarray]:
     n0 = state.loop_array("noise_w_per_hz")
     return (
-        state.loop_array("power_ul_w") * state.gain_ul / n0,
-        state.loop_array("power_dl_w") * state.gain_dl / n0,
+        snr_coefficient_hz(state.loop_array("power_ul_w"), state.gain_ul, n0),
+        snr_coefficient_hz(state.loop_array("power_dl_w"), state.gain_dl, n0),
     )
 
 

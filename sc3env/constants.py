@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sc3env.link import snr_coefficient_hz
 from sc3env.scenario import Scenario
 
 __all__ = ["LoopConstants"]
@@ -63,7 +64,7 @@ class LoopConstants:
             alpha_cycles_per_bit=arr("alpha_cycles_per_bit"),
             cycle_s=arr("cycle_s"),
             cpu_hz=cpu,
-            snr_per_gain_hz=power / np.concatenate([noise, noise]),
+            snr_per_gain_hz=snr_coefficient_hz(power, 1.0, np.concatenate([noise, noise])),
             penalty=scenario.unstable_penalty * scale,
             bandwidth_hz=float(scenario.bandwidth_hz),
             cpu_pool_hz=float(scenario.cpu_hz),

@@ -85,8 +85,15 @@ def gain_from_path_loss_db(path_loss_db: np.ndarray | float) -> np.ndarray:
 def snr_coefficient_hz(
     power_w: np.ndarray | float, gain: np.ndarray | float, noise_w_per_hz: np.ndarray | float
 ) -> np.ndarray:
-    """``c = P |h|^2 / N0`` in hertz: the SNR is ``c / B`` over bandwidth ``B``."""
-    return np.asarray(power_w, dtype=float) * np.asarray(gain) / np.asarray(noise_w_per_hz)
+    """``c = P |h|^2 / N0`` in hertz: the SNR is ``c / B`` over bandwidth ``B``.
+
+    The one formula for ``c``, evaluated as ``|h|^2 (P / N0)``: the env multiplies each
+    cycle's gains by the fixed factor ``P / N0`` (:attr:`sc3env.constants.LoopConstants.
+    snr_per_gain_hz`, this at ``|h|^2 = 1``), and the solvers and schemes call this, so every
+    layer sees the same ``c`` to the bit."""
+    return np.asarray(gain, dtype=float) * (
+        np.asarray(power_w, dtype=float) / np.asarray(noise_w_per_hz, dtype=float)
+    )
 
 
 def rate_bps(bandwidth_hz: np.ndarray | float, c_hz: np.ndarray | float) -> np.ndarray:
