@@ -88,6 +88,7 @@ from baselines.p3 import solve_p3
 from baselines.requirement import bandwidth_for_task_bits, penalty_task_bits
 from baselines.served_sets import all_subsets, greedy_served
 from sc3env.action import KAPPA_SHARE, KAPPA_UL, allocation_to_action
+from sc3env.config import loop_array
 from sc3env.control import excess_cost
 from sc3env.env import GAIN_SPAN_DB, MAX_CSI_DELAY
 from sc3env.link import rate_bps
@@ -243,7 +244,7 @@ class RequirementMap:
             self._nominal = np.asarray(channel["nominal_gain"], dtype=float)
 
         def arr(f: str) -> np.ndarray:
-            return np.array([float(getattr(lp, f)) for lp in loops])
+            return loop_array(loops, f)
 
         # c = P g / N0 per unit gain (LoopConfig.snr_coefficients_hz at g = 1).
         unit = [lp.snr_coefficients_hz(1.0, 1.0) for lp in loops]

@@ -38,8 +38,16 @@ from scipy import special
 
 from baselines.coupling import dp_couple
 from baselines.p3 import solve_p3
-from baselines.schemes import SCHEMES, CellState, JointOptimal, _cores, allocation_action
+from baselines.schemes import (
+    SCHEMES,
+    CellState,
+    JointOptimal,
+    _cores,
+    allocation_action,
+    cell_resources,
+)
 from sc3env.channel import ChannelParams
+from sc3env.config import loop_array
 from sc3env.env import GAIN_SPAN_DB, MAX_CSI_DELAY
 from sc3env.link import rate_bps, snr_coefficient_hz
 
@@ -292,7 +300,7 @@ class CausalScheme(JointOptimal):
         self._obs_dim = core.observation_space.shape[-1]
         self._stats: dict[str, np.ndarray] | None = None
         self._loops = tuple(core.loops)
-        self._nv = np.array([lp.noise_entropy_power for lp in self._loops])
+        self._nv = loop_array(self._loops, "noise_entropy_power")
         self._log_span = math.log1p(float(sc.unstable_penalty))
 
     # -- observation ---------------------------------------------------------------------
@@ -499,21 +507,11 @@ class CausalScheme(JointOptimal):
         and (dynamic mode) the entropy decoded from the observation."""
         core = _cores(self.env)[0]
         sc = core.scenario
-        n = obs.shape[0]
-        scale = np.array([lp.lqr_scale for lp in self._loops])
-        if sc.cpu_shared:
-            cpu = np.full(n, float(sc.cpu_hz))
-        else:
-            cpu = np.tile(np.array([lp.cpu_hz for lp in self._loops], dtype=float), (n, 1))
         return CellState(
             loops=self._loops,
             gain_ul=gains[:, : self.k],
             gain_dl=gains[:, self.k :],
-            bandwidth_hz=np.full(n, float(sc.bandwidth_hz)),
-            cpu_hz=cpu,
-            cpu_shared=bool(sc.cpu_shared),
-            cost_mode=str(sc.cost_mode),
-            penalty=np.tile(float(sc.unstable_penalty) * scale, (n, 1)),
+            **cell_resources(sc, self._loops, obs.shape[0]),
             entropy_state=self._entropy(obs),
         )
 

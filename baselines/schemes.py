@@ -36,7 +36,7 @@ from baselines.joint import JointProblem, loop_parameter_arrays, solve_joint
 from baselines.p3 import solve_p3
 from baselines.static5g import STATIC_TIME_FRACTIONS
 from baselines.sumrate import sum_rate_batch
-from sc3env.config import LoopConfig
+from sc3env.config import LoopConfig, loop_array
 from sc3env.link import snr_coefficient_hz
 
 __all__ = [
@@ -73,7 +73,7 @@ class CellState:
         return self.gain_ul.shape[0]
 
     def loop_array(self, field: str) -> np.ndarray:
-        return np.array([getattr(lp, field) for lp in self.loops], dtype=float)
+        return loop_array(self.loops, field)
 
 
 def _cores(env: Any) -> list[Any]:
@@ -90,25 +90,31 @@ def _core_state(core: Any) -> dict[str, Any]:
     loops = tuple(core.loops)
     g_u = np.atleast_2d(np.asarray(core.current_gain_ul, dtype=float))
     g_d = np.atleast_2d(np.asarray(core.current_gain_dl, dtype=float))
-    n = g_u.shape[0]
-    scale = np.array([lp.lqr_scale for lp in loops])
-    if sc.cpu_shared:
-        cpu = np.full(n, float(sc.cpu_hz))
-    else:
-        cpu = np.tile(np.array([lp.cpu_hz for lp in loops], dtype=float), (n, 1))
     ent = core.entropy_state
     return {
         "loops": loops,
         "gain_ul": g_u,
         "gain_dl": g_d,
+        **cell_resources(sc, loops, g_u.shape[0]),
+        "time_control": str(sc.time_control),
+        "entropy_state": None if ent is None else np.atleast_2d(np.asarray(ent, dtype=float)),
+    }
+
+
+def cell_resources(sc: Any, loops: Sequence[LoopConfig], n: int) -> dict[str, Any]:
+    """The static :class:`CellState` fields of ``n`` cells of scenario ``sc``: bandwidth,
+    CPU (per loop, or the pool), cost mode and the penalty cap."""
+    if sc.cpu_shared:
+        cpu = np.full(n, float(sc.cpu_hz))
+    else:
+        cpu = np.tile(loop_array(loops, "cpu_hz"), (n, 1))
+    return {
         "bandwidth_hz": np.full(n, float(sc.bandwidth_hz)),
         "cpu_hz": cpu,
         "cpu_shared": bool(sc.cpu_shared),
         "cost_mode": str(sc.cost_mode),
-        "time_control": str(sc.time_control),
         # The env caps every loop-cycle's excess at unstable_penalty * lqr_scale (both modes).
-        "penalty": np.tile(float(sc.unstable_penalty) * scale, (n, 1)),
-        "entropy_state": None if ent is None else np.atleast_2d(np.asarray(ent, dtype=float)),
+        "penalty": np.tile(float(sc.unstable_penalty) * loop_array(loops, "lqr_scale"), (n, 1)),
     }
 
 

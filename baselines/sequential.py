@@ -60,7 +60,7 @@ import numpy as np
 
 from baselines.p3 import solve_p3
 from baselines.schemes import SCHEMES, CellState, JointOptimal, Scheme
-from sc3env.config import LoopConfig
+from sc3env.config import LoopConfig, loop_array
 from sc3env.control import dynamic_entropy_step
 from sc3env.cycle import optimal_times
 from sc3env.env import MultiLoopEnv
@@ -200,7 +200,7 @@ class SequentialProblem:
             raise ValueError("gains must be finite and > 0")
 
         def arr(f: str) -> np.ndarray:
-            return np.array([float(getattr(lp, f)) for lp in loops])
+            return loop_array(loops, f)
 
         n0 = arr("noise_w_per_hz")
         weight = arr("n_state") * arr("det_m_root") * arr("noise_entropy_power")
@@ -251,7 +251,7 @@ def _check_env(env: Any) -> Any:
 
 
 def _entropy_ratio(core: Any) -> np.ndarray:
-    nv = np.array([lp.noise_entropy_power for lp in core.loops])
+    nv = loop_array(core.loops, "noise_entropy_power")
     return np.maximum(np.asarray(core.entropy_state, dtype=float) / nv, 1.0)
 
 

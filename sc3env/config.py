@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import numbers
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -18,7 +19,13 @@ from sc3env.link import (
     snr_coefficient_hz,
 )
 
-__all__ = ["LoopConfig"]
+__all__ = ["LoopConfig", "loop_array"]
+
+
+def loop_array(loops: Sequence[LoopConfig], field: str) -> np.ndarray:
+    """``(K,)`` float array of one field (or derived property) of each loop: how every
+    layer turns loop configurations into per-loop arrays."""
+    return np.array([float(getattr(lp, field)) for lp in loops])
 
 
 def _is_real(value: Any) -> bool:

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sc3env.config import loop_array
 from sc3env.link import snr_coefficient_hz
 from sc3env.scenario import Scenario
 
@@ -50,7 +51,7 @@ class LoopConstants:
         arr = scenario.loop_array
         k = len(loops)
         power = np.concatenate([arr("power_ul_w"), arr("power_dl_w")])
-        noise = np.array([lp.noise_w_per_hz for lp in loops])
+        noise = loop_array(loops, "noise_w_per_hz")
         cpu = np.full(k, scenario.cpu_hz / k) if scenario.cpu_shared else arr("cpu_hz")
         scale = arr("lqr_scale")
         out = cls(
@@ -58,8 +59,8 @@ class LoopConstants:
             log2_det_a=arr("log2_det_a"),
             lqr_scale=scale,
             lqr_floor=arr("lqr_floor"),
-            noise_entropy_power=np.array([lp.noise_entropy_power for lp in loops]),
-            det_m_root=np.array([lp.det_m_root for lp in loops]),
+            noise_entropy_power=loop_array(loops, "noise_entropy_power"),
+            det_m_root=loop_array(loops, "det_m_root"),
             rho=arr("rho"),
             alpha_cycles_per_bit=arr("alpha_cycles_per_bit"),
             cycle_s=arr("cycle_s"),

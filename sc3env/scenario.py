@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from sc3env.channel import CHANNEL_MODELS, DELAY_SPREAD_RANGE_S, TDL_PROFILES
-from sc3env.config import LoopConfig
+from sc3env.config import LoopConfig, loop_array
 from sc3env.control import Plant
 
 __all__ = [
@@ -290,7 +290,7 @@ class Scenario:
 
     def loop_array(self, field: str) -> np.ndarray:
         """``(K,)`` float array of one per-loop field of :attr:`effective_loops`."""
-        return np.array([float(getattr(lp, field)) for lp in self.effective_loops])
+        return loop_array(self.effective_loops, field)
 
     # -- building ------------------------------------------------------------------------
     def replace(self, **changes: Any) -> Scenario:
