@@ -524,6 +524,7 @@ def simulate(
     parts: bool = False,
     fading_trace: np.ndarray | None = None,
     los_phase_trace: np.ndarray | None = None,
+    out: np.ndarray | None = None,
 ) -> tuple[ChannelState, np.ndarray] | tuple[ChannelState, np.ndarray, TraceParts]:
     """Advance ``C = normals.shape[0]`` cycles; returns the final state and the power gains
     of the ``C`` new cycles, ``(C,) + B + (2, K)`` (axis -2: UL, DL), and with
@@ -536,7 +537,8 @@ def simulate(
 
     ``normals``/``uniforms`` are ``(C,) + B + (n,)`` (:func:`draw_innovations`, stacked on
     axis 1 for a batch). Cycle ``t`` of the result is the state after ``t + 1`` updates, the
-    same as ``t + 1`` calls of :func:`advance` with the same innovations.
+    same as ``t + 1`` calls of :func:`advance` with the same innovations. ``out`` (float,
+    ``(C,) + B + (2, K)``): where to write the gains (returned), instead of a new array.
     """
     c = normals.shape[0]
     batch = state.fading.shape[:-2]
@@ -564,7 +566,11 @@ def simulate(
         rho = params.fading_coefficient
         gm = np.sqrt(0.5 * (1.0 - rho * rho))  # sqrt(1 - J0^2) times the CN(0, 1) scale
         if params.block_cycles == 1:
-            fading_trace = _ar1(fading, rho, w * gm)
+            # Cycle-major (a batch's draws are env-major): _ar1 steps over contiguous rows.
+            # A transposing copy, then the product in place, beats a transposing product.
+            drive = np.empty(w.shape, dtype=complex)
+            drive[...] = w
+            fading_trace = _ar1(fading, rho, np.multiply(drive, gm, out=drive))
             fading = fading_trace[-1]
         else:
             # Updates on cycles whose index is a multiple of block_cycles (Gauss-Markov with
@@ -582,7 +588,9 @@ def simulate(
     if params.shadowing_varies:
         r = params.shadowing_coefficient
         v = normals[..., col : col + lk].reshape((c, *batch, nl, k))
-        drive = params.shadowing_std_db * np.sqrt(1.0 - r * r) * v
+        drive = np.empty(v.shape)
+        drive[...] = v  # cycle-major, as the fading's drive
+        np.multiply(params.shadowing_std_db * np.sqrt(1.0 - r * r), drive, out=drive)
         shadow_trace = _ar1(shadow, r, drive)
         shadow = shadow_trace[-1]
     else:
@@ -597,7 +605,7 @@ def simulate(
         pl = params.static_path_loss_db
         position = state.position_m
     shape = (c, *batch, 2, k)
-    gains = _gain(params, pl, shadow_trace, fading_trace, los_phase, shape)
+    gains = _gain(params, pl, shadow_trace, fading_trace, los_phase, shape, out)
     los_last = los_phase if los_phase_trace is None else los_phase_trace[-1]
     new_state = ChannelState(fading, los_last, shadow, position, heading, waypoint, state.cycle + c)
     if not parts:
@@ -652,7 +660,8 @@ def large_scale_gain(params: ChannelParams, state: ChannelState) -> np.ndarray:
 
 def _small_scale_power(params: ChannelParams, fading: np.ndarray, los_phase: np.ndarray):
     if params.fading == "rayleigh":
-        return np.square(np.abs(fading))
+        power = np.abs(fading)
+        return np.square(power, out=power)
     k = params.rician_k
     a = math.sqrt(k / (k + 1.0))
     b = math.sqrt(1.0 / (k + 1.0))
@@ -668,15 +677,18 @@ def _gain(
     fading: np.ndarray | None,
     los_phase: np.ndarray,
     shape: tuple[int, ...],
+    out: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Gains of ``shape``: the large-scale part at the (often smaller) broadcast shape of
-    path loss and shadowing (TDD: ``L = 1`` broadcasts to both links), times the
-    small-scale power."""
+    """Gains of ``shape`` (into ``out`` if given): the large-scale part at the (often
+    smaller) broadcast shape of path loss and shadowing (TDD: ``L = 1`` broadcasts to both
+    links), times the small-scale power."""
     large = np.exp(np.add(pl_db, shadow_db) * (-math.log(10.0) / 10.0))  # 10^(-dB/10)
+    if out is None:
+        out = np.empty(shape)
     if params.fading == "none":
-        return np.ascontiguousarray(np.broadcast_to(large, shape))
-    power = _small_scale_power(params, fading, los_phase)
-    return np.multiply(large, power, out=np.empty(shape))
+        out[...] = large
+        return out
+    return np.multiply(large, _small_scale_power(params, fading, los_phase), out=out)
 
 
 def power_gain(params: ChannelParams, state: ChannelState) -> np.ndarray:

@@ -1,12 +1,16 @@
 """The batched simulator core: state and step of a batch of SC³ cells.
 
+One concept (hence its size): the simulator state and its one step path.
+
 :class:`SimCore` holds the channel trace (generated :data:`MAX_CHUNK_CYCLES` cycles at a
 time), the observations and the one step path of the env: a fused, vectorized
 transcription of the pure functions of :mod:`sc3env.link`, :mod:`sc3env.cycle` and
 :mod:`sc3env.action` over ``batch + (K,)`` arrays (checked against them in
 ``tests/test_env_api.py``). It serves :class:`sc3env.env.MultiLoopEnv` (``batch = ()``,
 the batch of one) and :class:`sc3env.vector.MultiLoopVectorEnv` (``batch = (N,)``) alike,
-so both give the same bits. Also here: :func:`check_action`, the action check of both.
+so both give the same bits. Also here: :func:`check_action`, the action check of both;
+:class:`StepInfo`, the step's info (a cheap deep copy). A batch re-seeds its generators
+through :mod:`sc3env.seeding`.
 
 Per-link arrays of the step are kept in "halves" ``(2,) + batch + (K,)`` (UL block, then
 DL block): each block is contiguous, which numpy's element loops run fastest on.
@@ -14,6 +18,7 @@ DL block): each block is contiguous, which numpy's element loops run fastest on.
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Sequence
 from typing import Any
@@ -40,8 +45,16 @@ from sc3env.cycle import cycle_bits, optimal_times
 from sc3env.link import rate_bps
 from sc3env.observation import MAX_CSI_DELAY, encode_gains_db, static_features
 from sc3env.scenario import Scenario
+from sc3env.seeding import draw_seeds, generators
 
-__all__ = ["INFO_KEYS", "MAX_CHUNK_CYCLES", "SPACE_FIELDS", "SimCore", "check_action"]
+__all__ = [
+    "INFO_KEYS",
+    "MAX_CHUNK_CYCLES",
+    "SPACE_FIELDS",
+    "SimCore",
+    "StepInfo",
+    "check_action",
+]
 
 _LN2 = math.log(2.0)
 
@@ -71,6 +84,27 @@ SPACE_FIELDS = ("cpu_mode", "time_control")
 """Scenario fields (besides the loops and the cost mode) that shape the spaces."""
 
 _FLOAT_DTYPES = (np.dtype(np.float32), np.dtype(np.float64))
+
+
+class StepInfo(dict):
+    """A step's ``info``: a dict whose deep copy copies its arrays directly. SB3's
+    ``DummyVecEnv`` deep-copies every info of every step, and the generic deepcopy of a
+    dozen small arrays costs more than the step itself."""
+
+    __slots__ = ()
+
+    def __deepcopy__(self, memo: dict[int, Any]) -> StepInfo:
+        out = StepInfo()
+        memo[id(self)] = out
+        for key, value in self.items():
+            if type(value) is np.ndarray and not value.dtype.hasobject:
+                copied = memo.get(id(value))  # shared arrays stay shared, as in deepcopy
+                if copied is None:
+                    copied = memo[id(value)] = value.copy(order="K")
+            else:
+                copied = copy.deepcopy(value, memo)
+            out[key] = copied
+        return out
 
 
 def check_action(action: Any, shape: tuple[int, ...]) -> np.ndarray:
@@ -141,6 +175,9 @@ class SimCore:
         self.chunk_cycles = min(self.horizon + 1, self.max_chunk_cycles)
         self._static = static_features(scenario, c)
         self._init_csi(scenario)
+        # Internal per-chunk arrays (never handed out), made once and refilled each chunk.
+        self._meas = np.empty((self._csi_pad + 1 + self.chunk_cycles, *batch, 2 * k))
+        self._snr = np.empty((self.chunk_cycles + 1, 2, *batch, k))
         n_base = 2 * k + self._static.size + self.cost.obs_features * k
         self._cost_obs = slice(2 * k + self._static.size, n_base)
         # The CSI blocks (age, history) come last: the default layout is today's.
@@ -171,6 +208,7 @@ class SimCore:
             return np.stack([full(ul), full(dl)])
 
         self._kvec = halves(KAPPA_SHARE, -KAPPA_UL)
+        self._kvec_flat = self._kvec.reshape(-1).copy()  # one env's action is UL | DL already
         self._inv_weight = halves(_LN2 / c.rho, _LN2)
         self._comp = full(c.alpha_cycles_per_bit / (c.rho * c.cpu_hz))
         self._bandwidth = full(c.bandwidth_hz)
@@ -193,6 +231,9 @@ class SimCore:
             [np.empty(shape_k), np.empty(shape_k), self._comp, full(1 / c.rho)]
         )
         self.last_info: dict[str, np.ndarray] | None = None
+        self._ch_rngs: list[np.random.Generator] | None = None
+        self._csi_rngs: list[np.random.Generator] | None = None
+        self._cost_rngs: list[np.random.Generator] | None = None
 
     def _init_csi(self, scenario: Scenario) -> None:
         """CSI settings (``docs/csi.md``): delay, errors, history and the observation blocks."""
@@ -214,6 +255,8 @@ class SimCore:
         self.n_csi_obs = (self.k if flag else 0) + 2 * self.k * self.csi_history
         # Measured rows before a chunk's first one that observations may still show.
         self._csi_pad = self.csi_delay + self.csi_history
+        # Chunk row r shows the measurement of cycle r - csi_delay: measured row r + shift.
+        self._shown_shift = self._csi_pad - self.csi_delay
         # Large-scale gains are kept per cycle only where they vary (mobility, shadowing).
         self._large_varies = self.params.mobility != "none" or self.params.shadowing_varies
         nl = self.params.n_fading_links
@@ -280,32 +323,32 @@ class SimCore:
         """Start an episode; ``rngs`` are the envs' ``np_random`` (one per env)."""
         # Dedicated generators, seeded from np_random: the channel (and so the whole
         # trace) depends on the seed only, never on actions.
-        seeds = [rng.integers(0, 2**63, size=2) for rng in rngs]
-        self._ch_rngs = [np.random.default_rng(int(s[0])) for s in seeds]
+        # A core keeps its generators from episode to episode and re-seeds them.
+        seeds = draw_seeds(rngs)
+        ch_seeds = [s[0] for s in seeds]
+        self._ch_rngs = generators(self._ch_rngs, ch_seeds)
         # CSI errors: a stream of their own (a child of the channel's seed), so that CSI
         # settings never move the channel and np_random is consumed as without them.
         # Made only where CSI errors draw from it.
-        self._csi_rngs = [
-            np.random.default_rng(np.random.SeedSequence(int(s[0]), spawn_key=(1,)))
-            for s in (seeds if self._csi_normals else ())
-        ]
+        if self._csi_normals:
+            self._csi_rngs = generators(self._csi_rngs, ch_seeds, (1,))
         if type(self.cost).reset is CostModel.reset:  # a model without randomness
             cost_rngs: list[np.random.Generator] = []
         else:
-            cost_rngs = [np.random.default_rng(int(s[1])) for s in seeds]
+            self._cost_rngs = generators(self._cost_rngs, [s[1] for s in seeds])
+            cost_rngs = self._cost_rngs
         n_init, m_init = ch.initial_sizes(self.params)
         (n0, m0), (normals, uniforms) = self._draw(n_init, m_init)
         state = ch.initial_state_from(self.params, n0, m0)
         if self._tdl is not None:  # its own stream, a child of the channel seed
-            self._tdl.reset([int(s[0]) for s in seeds])
+            self._tdl.reset(ch_seeds)
             state = self._tdl.initial_state(state)
         self._ch_state = state
         gain0 = ch.power_gain(self.params, state).reshape((*self.batch, 2 * self.k))
         large0 = ch.large_scale_gain(self.params, state)
-        self._meas = None  # measured CSI rows (the first chunk measures cycle 0 too)
         self._first_parts = (large0, state.fading, state.los_phase)
         self._abs0 = 0  # episode cycle of the chunk's row 0
-        self._start_chunk(gain0, normals, uniforms)
+        self._start_chunk(gain0, normals, uniforms, first=True)
         self.cost.reset(cost_rngs)
         self.t = 0
         self.last_info = None
@@ -357,8 +400,10 @@ class SimCore:
         large: np.ndarray,
         fading: np.ndarray | None,
         los_phase: np.ndarray,
-    ) -> np.ndarray:
-        """Normalized observed gains (float64, in [-1, 1]) of cycles ``(R,) + B + (2K,)``."""
+        out: np.ndarray,
+    ) -> None:
+        """Normalized observed gains (float64, in [-1, 1]) of cycles ``(R,) + B + (2K,)``,
+        written to ``out`` (of that shape)."""
         rows = gains.shape[0]
         seen_g = gains
         z = self._draw_csi(rows) if self._csi_normals else None
@@ -369,67 +414,73 @@ class SimCore:
                 self.params, large, fading, los_phase, z[..., :n_est], self.csi_nmse
             ).reshape(gains.shape)
             col = n_est
-        seen_db = np.maximum(seen_g, 1e-300)
+        seen_db = np.maximum(seen_g, 1e-300, out=out)
         np.log10(seen_db, out=seen_db)
         np.multiply(10.0, seen_db, out=seen_db)
         if self.csi_noise_std_db > 0:
-            seen_db = seen_db + self.csi_noise_std_db * z[..., col:]
-        return encode_gains_db(seen_db, self.center_db)
+            np.add(seen_db, self.csi_noise_std_db * z[..., col:], out=seen_db)
+        encode_gains_db(seen_db, self.center_db)
 
     def _start_chunk(
         self,
         gain_before: np.ndarray,
         normals: np.ndarray | None = None,
         uniforms: np.ndarray | None = None,
+        first: bool = False,
     ) -> None:
         """Generate the next ``chunk_cycles`` cycles of channel (rows 1..C; row 0 is the
         cycle before, ``batch + (2K,)``) from the chunk's draws ``(C,) + B + (n,)`` (drawn
-        here if not given)."""
+        here if not given); ``first``: the episode's first chunk."""
         if normals is None or uniforms is None:
             _, (normals, uniforms) = self._draw()
         n, k, batch = self.chunk_cycles, self.k, self.batch
         nn, nu = self.params.innovation_sizes
         small = {} if self._tdl is None else self._tdl.chunk(self._ch_state, n)
-        self._ch_state, gains, parts = ch.simulate(
-            self.params, self._ch_state, normals[..., :nn], uniforms[..., :nu], parts=True, **small
+        # A new array each chunk (info hands out views of it); rows 1..C written in place.
+        gains = np.empty((n + 1, *batch, 2 * k))
+        gains[0] = gain_before
+        self._ch_state, _, parts = ch.simulate(
+            self.params,
+            self._ch_state,
+            normals[..., :nn],
+            uniforms[..., :nu],
+            parts=True,
+            out=gains[1:].reshape((n, *batch, 2, k)),
+            **small,
         )
-        gains = gains.reshape((n, *batch, 2 * k))
-        meas_new = self._measure(gains, parts.large, parts.fading, parts.los_phase)
+        gains.setflags(write=False)
+        self._gains = gains  # rows 0..C, (C + 1,) + B + (2K,)
+        # Measured rows: pad + 1 before the chunk's (kept from the last chunk; at an
+        # episode's start cycle 0's, shown for the cycles before it too), then the chunk's.
         pad = self._csi_pad
-        if self._meas is None:  # episode start: measure cycle 0, shown for earlier cycles too
+        meas = self._meas
+        if not first:
+            meas[: pad + 1] = meas[n:]
+        self._measure(gains[1:], parts.large, parts.fading, parts.los_phase, meas[pad + 1 :])
+        if first:
             large0, fading0, los0 = self._first_parts
-            m0 = self._measure(gain_before[None], large0[None], fading0[None], los0)
-            self._meas = np.concatenate([np.repeat(m0, pad + 1, axis=0), meas_new])
+            self._measure(gains[:1], large0[None], fading0[None], los0, meas[pad : pad + 1])
+            meas[:pad] = meas[pad]
             self._large_seen = large0.reshape((*batch, 2 * k))
             if self._large_varies:
                 rows = np.repeat(self._large_seen[None], pad + 1, axis=0)
                 self._large_seen = np.concatenate([rows, self._large_rows(parts, n)])
         else:
             self._abs0 += n
-            self._meas = np.concatenate([self._meas[-(pad + 1) :], meas_new])
             if self._large_varies:
                 tail = self._large_seen[-(pad + 1) :]
                 self._large_seen = np.concatenate([tail, self._large_rows(parts, n)])
-        gains = np.concatenate([gain_before[None], gains])
-        gains.setflags(write=False)
-        self._gains = gains  # rows 0..C, (C + 1,) + B + (2K,)
         # The step's SNR operand in halves, (C + 1, 2) + B + (K,): contiguous blocks.
         nb = len(batch)
         perm = (0, 1 + nb, *range(1, 1 + nb), 2 + nb)
         split = gains.reshape((n + 1, *self._halves_shape)).transpose(perm)
-        self._snr = np.multiply(split, self._snr_per_gain, out=np.empty(split.shape))
-        # Observed gains of row r: the measurement of cycle r - csi_delay (self._meas row
-        # pad + r - delay), rounded to float32; row 0 is never observed.
-        delay = self.csi_delay
-        chan = np.empty((n + 1, *batch, 2 * k), dtype=np.float32)
-        chan[0] = 0.0
-        chan[1:] = self._meas[pad + 1 - delay : pad + n + 1 - delay]
-        self._chan_obs = chan
+        np.multiply(split, self._snr_per_gain, out=self._snr)
         self._csi_rows = self._csi_blocks(n) if self.n_csi_obs else None
         if self._full_obs:
             obs = np.empty((n + 1, *self._obs_template.shape), dtype=np.float32)
             obs[...] = self._obs_template
-            obs[..., : 2 * k] = chan
+            shift = self._shown_shift
+            obs[1:, ..., : 2 * k] = meas[1 + shift : n + 1 + shift]  # rounded to float32
             if self._csi_rows is not None:
                 obs[..., self._csi_obs] = self._csi_rows
             self._obs_rows = obs
@@ -460,7 +511,7 @@ class SimCore:
         if self._full_obs:
             return self._obs_rows[row].copy()
         obs = self._obs_template.copy()
-        obs[..., : 2 * self.k] = self._chan_obs[row]
+        obs[..., : 2 * self.k] = self._meas[row + self._shown_shift]  # rounded to float32
         if self._csi_rows is not None:
             obs[..., self._csi_obs] = self._csi_rows[row]
         if self._has_cost_obs:
@@ -507,28 +558,31 @@ class SimCore:
             b_u, b_d, cpu, t_u, t_c, t_d, bits_ul, bits_dl, d = self._general_cycle(a, snr)
         excess = self.cost.step(d)
         gains, k = self._gains[row], self.k
-        info = {
-            "gain_ul": gains[..., :k],
-            "gain_dl": gains[..., k:],
-            "bandwidth_ul_hz": b_u,
-            "bandwidth_dl_hz": b_d,
-            "cpu_hz": cpu,
-            "time_ul_s": t_u,
-            "time_comp_s": t_c,
-            "time_dl_s": t_d,
-            "task_bits": d,
-            "lqr_cost": np.add(excess, self._floor),
-            "stable": np.greater(d, self._log2_det_a),
-            "excess_cost": excess,
-            "bits_ul": bits_ul,
-            "bits_dl": bits_dl,
-        }
+        info = StepInfo(
+            {
+                "gain_ul": gains[..., :k],
+                "gain_dl": gains[..., k:],
+                "bandwidth_ul_hz": b_u,
+                "bandwidth_dl_hz": b_d,
+                "cpu_hz": cpu,
+                "time_ul_s": t_u,
+                "time_comp_s": t_c,
+                "time_dl_s": t_d,
+                "task_bits": d,
+                "lqr_cost": np.add(excess, self._floor),
+                "stable": np.greater(d, self._log2_det_a),
+                "excess_cost": excess,
+                "bits_ul": bits_ul,
+                "bits_dl": bits_dl,
+            }
+        )
         if self.cost.info:
             info.update(self.cost.info)
         self.last_info = info
-        reward = np.add.reduce(excess, -1) * self._neg_inv_k
-        if not self.batch:
-            reward = float(reward)
+        if self.batch:
+            reward = np.add.reduce(excess, -1) * self._neg_inv_k
+        else:  # the same product, in Python floats
+            reward = float(np.add.reduce(excess)) * self._neg_inv_k
         # Next cycle (a new channel chunk when this one is used up).
         self.t += 1
         row += 1
@@ -543,12 +597,16 @@ class SimCore:
         operation sequence, so bitwise equal), rate_bps and optimal_times over UL | DL
         halves (checked against them in the tests)."""
         x = self._x
-        np.multiply(a.reshape(self._halves_shape).transpose(self._halves_perm), self._kvec, x)
+        if self.batch:
+            np.multiply(a.reshape(self._halves_shape).transpose(self._halves_perm), self._kvec, x)
+        else:  # flat operands: numpy's cheapest call
+            np.multiply(a, self._kvec_flat, x.reshape(-1))
         np.exp(x, x)
         u, v = x[0], x[1]
         bw = np.empty(self._shape_h)
         b_u, b_d = bw[0], bw[1]
-        np.divide(u, np.add.reduce(u, axis=-1, keepdims=True), b_u)  # w = softmax(5 a_share)
+        # w = softmax(5 a_share); reduce's arguments positional (keywords cost ~1 us more).
+        np.divide(u, np.add.reduce(u, -1, None, None, True), b_u)
         np.multiply(b_u, self._bandwidth, b_u)
         np.divide(b_u, np.add(v, self._ones, self._one_plus_v), b_u)  # B_u = B w phi
         np.multiply(b_u, v, b_d)  # B_d = B w (1 - phi) = B_u e^(-KAPPA_UL a_ul)

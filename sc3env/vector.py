@@ -29,6 +29,7 @@ from sc3env.env import scenario_from_kwargs
 from sc3env.observation import gain_center_db
 from sc3env.render import render_ansi, render_rgb
 from sc3env.scenario import Scenario
+from sc3env.seeding import reseed
 
 __all__ = ["MultiLoopVectorEnv"]
 
@@ -149,7 +150,7 @@ class MultiLoopVectorEnv(VectorEnv):
                 raise ValueError(f"seed must be an int or a list of {self.num_envs} seeds")
         if self._env_rngs is None:
             self._env_rngs = [seeding.np_random(s)[0] for s in seeds]
-        else:
+        elif None in seeds or not reseed(self._env_rngs, seeds):  # reseed: np_random's streams
             for i, s in enumerate(seeds):
                 if s is not None:
                     self._env_rngs[i] = seeding.np_random(s)[0]

@@ -90,6 +90,7 @@ COMPARE_JOBS: tuple[tuple[str, tuple[str, ...]], ...] = (
 SKIP_COLUMNS = {
     "decision_time_mean_s",
     "decision_time_p95_s",
+    "decision_time_ms",  # the paper figures' timing column
     "wall_time_s",
     "config_sha256",
     "sc3env_version",
