@@ -31,9 +31,10 @@ contributes a 2x2 (3x3 with CPU) Hessian block; the coupling enters through a 1x
 Schur complement whose solution is the bandwidth (CPU) price. Backtracking keeps every
 iterate in the stable domain. It stops at Newton decrement ``lambda^2/2 <= 1e-15 f``, then
 takes one polishing step. With per-loop CPU the 2x2 blocks are inverted in closed form
-(:class:`_BandwidthModel`, :func:`_newton_bandwidth`); the start gives each served loop the
-bandwidth it needs to beat its penalty plus an equal part of the rest, which lies strictly
-inside the domain. That requirement is the convex problem ``min B_u + B_d`` s.t.
+(:class:`_BandwidthModel`), otherwise by batched linear algebra (:class:`_BlockModel`), in
+one iteration (:func:`_newton`). The start gives each served loop the bandwidth it needs to
+beat its penalty plus an equal part of the rest, which lies strictly inside the domain.
+That requirement is the convex problem ``min B_u + B_d`` s.t.
 ``1/(rho R_u) + 1/R_d <= T/D - alpha/(rho f)``, whose KKT system (equal marginals, target
 met) is solved by a 2-D Newton method in ``(log B_u, log B_d)`` (:func:`_requirement_newton`,
 a few iterations; a bracketing fallback covers the rest).
@@ -157,14 +158,16 @@ def _solve_joint(prob: JointProblem) -> JointSolution:
     gap = np.zeros(n)
     if np.all(np.isfinite(prob.penalty)):
         best = cost.sum(axis=1)
-        base, d_drop = _drop_bounds(prob, allowed, x, nu, served, best)
+        # The tangent bound holds where the root serves every allowed loop.
+        tangent = (served == allowed).all(axis=1)
+        d_drop = _drop_bounds(prob, x, nu, served)
         # Proven when no set of given-up loops has a bound below the root's cost: the
-        # lowest bound is base + (sum of the negative d_j), or base + min d if none is.
+        # lowest bound is best + (sum of the negative d_j), or best + min d if none is.
         finite = np.isfinite(d_drop)
         neg = np.where(finite, np.minimum(d_drop, 0.0), 0.0).sum(axis=1)
         d_min = np.where(finite, d_drop, np.inf).min(axis=1)
-        lowest = np.where(neg < 0, base + neg, base + d_min)
-        proven = (served == allowed).all(axis=1) & (lowest >= best - 1e-12 * np.abs(best))
+        lowest = best + np.where(neg < 0, neg, d_min)
+        proven = tangent & (lowest >= best - 1e-12 * np.abs(best))
         open_cells = np.flatnonzero(~proven)
         if open_cells.size and k <= ENUMERATE_MAX_K:
             # Few loops: every served set in one batched solve is cheaper than any search.
@@ -183,13 +186,9 @@ def _solve_joint(prob: JointProblem) -> JointSolution:
             base_o, d_o = _dual_drop_bounds(
                 sub, allowed[open_cells], req_alone[open_cells], nu[open_cells]
             )
-            tangent = (served[open_cells] == allowed[open_cells]).all(axis=1)
             root_dual = base_o + np.where(np.isfinite(d_o), np.minimum(d_o, 0.0), 0.0).sum(1)
-            root_tan = base[open_cells] + np.where(
-                np.isfinite(d_drop[open_cells]), np.minimum(d_drop[open_cells], 0.0), 0.0
-            ).sum(1)
-            keep = tangent & (root_tan > root_dual)
-            base_o = np.where(keep, base[open_cells], base_o)
+            keep = tangent[open_cells] & (best[open_cells] + neg[open_cells] > root_dual)
+            base_o = np.where(keep, best[open_cells], base_o)
             d_o = np.where(keep[:, None], d_drop[open_cells], d_o)
             xs, nus, ss, gs, it_bb = _branch_and_bound(
                 sub,

@@ -50,7 +50,6 @@ def _price_response(
     x0: np.ndarray,
     mask: np.ndarray,
     max_iter: int = 100,
-    halvings: int = 60,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per-loop ``argmin_x c_k(x) + lam_k . E x`` by damped Newton from ``x0`` (inside the
     domain), loops independent; ``lam`` (N, K, m). Returns ``(x, value, slope)`` with
@@ -106,7 +105,7 @@ def _price_response(
             break
         t = np.where(done, 0.0, 1.0)
         near = dec <= 1e-10 * np.abs(f0)
-        for _ in range(halvings):
+        for _ in range(60):
             xt = x + t[..., None] * step
             ft = value(xt)
             dom = np.all(xt > 0, axis=-1) & np.isfinite(ft)
@@ -130,14 +129,12 @@ def _dual_at(
     req_x: np.ndarray,
     x0: np.ndarray,
     max_iter: int = 100,
-    halvings: int = 60,
 ) -> _Dual:
-    """The dual bound at prices ``lam`` (N, m) or per-loop ``(N, K, m)`` (then ``value`` is
-    not a bound; used for per-loop thresholds). ``req_x``: each allowed loop's requirement
+    """The dual bound at prices ``lam`` (N, m). ``req_x``: each allowed loop's requirement
     point (normalized); ``x0``: starts of the per-loop Newton (inside the domain)."""
     e = _constraint_matrix(x0.shape[-1])
-    lam_k = lam if lam.ndim == 3 else np.broadcast_to(lam[:, None, :], (*prob.shape, lam.shape[1]))
-    x, psi, slope = _price_response(prob, lam_k, x0, allowed, max_iter, halvings)
+    lam_k = np.broadcast_to(lam[:, None, :], (*prob.shape, lam.shape[1]))
+    x, psi, slope = _price_response(prob, lam_k, x0, allowed, max_iter)
     use = np.einsum("mp,nkp->nkm", e, x)
     if not prob.cpu_shared:
         # Served branch with x >= r: a free minimizer below the requirement means the
@@ -150,39 +147,125 @@ def _dual_at(
         slope = np.where(below[..., None, None], 0.0, slope)
     psi = np.where(allowed, psi, np.inf)
     value = np.minimum(prob.penalty, psi).sum(axis=1)
-    value = value - (lam.sum(axis=1) if lam.ndim == 2 else 0.0)
+    value = value - lam.sum(axis=1)
     return _Dual(lam, psi, use, value, x, slope)
 
 
 def _thresholds(
     prob: JointProblem,
     allowed: np.ndarray,
-    req_x: np.ndarray,
     lam0: np.ndarray,
     j: int,
     x0: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per-loop price ``t_k`` of resource ``j`` (the other prices fixed at ``lam0``) at
-    which ``psi_k = P_k``: served in the dual iff ``lam_j < t_k``. Newton on the concave
-    increasing ``psi_k(lam_j) - P_k`` (slope ``use_kj``) converges monotonically after at
-    most one step past the root."""
+    which ``psi_k = P_k``: served in the dual iff ``lam_j < t_k``, with the per-loop
+    minimizer there.
+
+    One Newton method per loop on ``(x_k, lam_kj)`` for the system ``grad c_k(x) + E^T lam
+    = 0`` (``x`` minimizes the Lagrangian) and ``c_k(x) + lam . E x = P_k`` (at the
+    threshold): the Jacobian is ``H`` bordered by ``E_j`` and the residual ``q = grad c_k
+    + E^T lam``, solved through ``H^-1`` (closed form for the 2x2 blocks). Steps that leave
+    the domain are halved; ``lam`` stays positive. The thresholds only order the loops and
+    place the search (the bound is evaluated exactly at the end), so a loop left
+    unconverged costs no validity."""
+    p = x0.shape[-1]
+    e = _constraint_matrix(p)
     lam = np.broadcast_to(lam0[:, None, :], (*prob.shape, lam0.shape[1])).copy()
-    x = x0
+    model = None if prob.cpu_shared else _BandwidthModel(prob)
+    x = np.where(allowed[..., None], x0, 0.5)
+    if j > 0:
+        # Along the CPU price (shared CPU) the thresholds stay at the start price: resolved,
+        # they place the coordinate search where the served-set search is weaker (measured
+        # on `dense` shared at 200 kHz: a cycle left 18% uncertified); the search along the
+        # CPU price is then the Newton of the piece alone.
+        return np.where(allowed, lam[..., j], 0.0), x
+
+    def evaluate(x_: np.ndarray):
+        if model is None:
+            return _evaluate(prob, x_)
+        c_, d_, g1, g2, h11, h12, h22 = model.evaluate(x_[..., 0], x_[..., 1], True)
+        return c_, d_, (g1, g2), (h11, h12, h22)
+
+    def newton_step(ev, lam_: np.ndarray):
+        """``(dx, dlam_j, E_j H^-1 E_j^T)`` of the bordered system at evaluation ``ev``."""
+        c_, _, grad, hess = ev
+        use = np.einsum("mp,nkp->nkm", e, x)
+        f3 = c_ + np.einsum("nkm,nkm->nk", lam_, use) - prob.penalty
+        if model is not None:
+            # 2x2 blocks (E = [1 1]): H^-1 through H / tr(H), as in the Newton direction.
+            h11, h12, h22 = hess
+            ridge = 1e-12 * (h11 + h22) + 1e-300
+            h11, h22 = h11 + ridge, h22 + ridge
+            inv_tr = 1.0 / (h11 + h22)
+            a11, a12, a22 = h11 * inv_tr, h12 * inv_tr, h22 * inv_tr
+            inv_det = inv_tr / (a11 * a22 - a12 * a12)
+            q1, q2 = grad[0] + lam_[..., 0], grad[1] + lam_[..., 0]
+            s1, s2 = (a22 * q1 - a12 * q2) * inv_det, (a11 * q2 - a12 * q1) * inv_det
+            b1, b2 = (a22 - a12) * inv_det, (a11 - a12) * inv_det  # H^-1 E_j
+            dl = (q1 * s1 + q2 * s2 - f3) / (use[..., 0] - q1 * b1 - q2 * b2)
+            return np.stack([-s1 - dl * b1, -s2 - dl * b2], axis=-1), dl, b1 + b2
+        eye = np.eye(p)
+        ridge = 1e-12 * np.trace(hess, axis1=-2, axis2=-1) + 1e-300
+        hess = hess + ridge[..., None, None] * eye
+        good = np.isfinite(hess).all(axis=(-2, -1))
+        hinv = np.linalg.inv(np.where(good[..., None, None], hess, eye))
+        q = grad + lam_ @ e
+        s_ = np.einsum("nkpq,nkq->nkp", hinv, q)
+        b_ = hinv @ e[j]
+        dl = (np.einsum("nkp,nkp->nk", q, s_) - f3) / (
+            use[..., j] - np.einsum("nkp,nkp->nk", q, b_)
+        )
+        return -s_ - dl[..., None] * b_, dl, b_ @ e[j]
+
+    # Start: the tangent from (0, P_k) to an exponential fit c0 exp(-beta (w - w0)) of the
+    # loop's cost along resource j at x0 (slope -g_j, curvature 1 / (E_j H^-1 E_j^T)):
+    # z = beta w solves z - log(1 + z) = beta w0 + log(c0 / P), the tangent's slope is
+    # P beta / (1 + z). From the root's price instead, Newton creeps up by doublings.
+    ev = evaluate(x)
+    _, _, hj = newton_step(ev, lam)
+    ej = e[j]
+    slope = -(ev[2] @ ej if model is None else ev[2][0]) / (ej @ ej)
+    w0 = x @ ej
+    beta = 1.0 / (hj * slope)
+    rhs = beta * w0 + np.log(ev[0] / prob.penalty)
+    z = rhs + np.log1p(rhs) + 1.0  # right of the root: Newton descends monotonically
+    for _ in range(20):
+        z = z - (z - np.log1p(z) - rhs) * (1.0 + z) / z
+    good = allowed & (slope > 0) & (rhs > 0) & np.isfinite(z) & (beta > 0)
+    lam[..., j] = np.where(good, prob.penalty * beta / (1.0 + z), lam[..., j])
+    scale = np.where(good, z / (beta * w0), 1.0)
+    x = x + ((scale - 1.0)[..., None] * ej) * x
+    ev = evaluate(x)
     conv = ~allowed
     for _ in range(40):
-        # One damped Newton step on x per step on lam: together a Newton method on
-        # (x, lam). The thresholds only order the loops and place the search (the bound is
-        # evaluated exactly at the end), so a loop left unconverged costs no validity.
-        dl = _dual_at(prob, lam, allowed, req_x, x, max_iter=1, halvings=12)
-        x = np.where(allowed[..., None], dl.x, x0)
-        res = dl.psi - prob.penalty
+        dx, dl, _ = newton_step(ev, lam)
         cur = lam[..., j]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            new = cur - res / dl.use[..., j]
-        new = np.where(np.isfinite(new), np.maximum(new, 0.25 * cur), cur)
-        conv |= np.abs(new - cur) <= 1e-7 * cur
-        lam[..., j] = np.where(conv, cur, new)
-        if np.all(conv):
+        ok_step = np.isfinite(dl) & np.isfinite(dx).all(axis=-1) & ~conv
+        dl = np.where(ok_step, dl, 0.0)
+        dx = np.where(ok_step[..., None], dx, 0.0)
+        conv |= ~ok_step | (np.abs(dl) <= 1e-7 * cur)
+        # Halve a step that leaves the domain or changes the price by more than a factor 4.
+        t = np.where(conv, 0.0, 1.0)
+        for _ in range(30):
+            xt = x + t[..., None] * dx
+            ev_t = evaluate(xt)
+            new = cur + t * dl
+            within = (new >= 0.25 * cur) & (new <= 4.0 * cur)
+            ok = (np.all(xt > 0, axis=-1) & np.isfinite(ev_t[0]) & within) | (t == 0)
+            if ok.all():
+                break
+            t = np.where(ok, t, 0.5 * t)
+        if not ok.all():
+            t = np.where(ok, t, 0.0)
+            xt = x + t[..., None] * dx
+            ev_t = evaluate(xt)
+            new = cur + t * dl
+        conv |= t == 0
+        # Where t = 0, xt is x: the evaluation at xt is the next iteration's.
+        x, ev = xt, ev_t
+        lam[..., j] = new
+        if conv.all():
             break
     return np.where(allowed, lam[..., j], 0.0), x
 
@@ -226,7 +309,7 @@ def _maximize_dual_along(
     """:func:`_maximize_dual` along price ``j``: returns the dual at the maximizer found,
     evaluated exactly (converged per-loop minima)."""
     n, k = prob.shape
-    thr, x_thr = _thresholds(prob, allowed, req_x, lam0, j, x0)
+    thr, x_thr = _thresholds(prob, allowed, lam0, j, x0)
     order = np.argsort(-np.where(allowed, thr, -np.inf), axis=1)
     t_sorted = np.take_along_axis(thr, order, axis=1)
     m = allowed.sum(axis=1)

@@ -1,7 +1,8 @@
 """Convex part of the joint optimum: per-loop cost, task bits and their derivatives in the
 normalized resources, and the feasible-start Newton method for a fixed served set
-(Boyd & Vandenberghe, Alg. 10.2): the generic path (per-loop blocks, batched linear
-algebra; shared CPU) and the closed-form 2x2 path for per-loop CPU."""
+(Boyd & Vandenberghe, Alg. 10.2): one iteration, whose direction comes from the per-loop
+blocks by batched linear algebra (shared CPU) or from the 2x2 blocks in closed form
+(per-loop CPU)."""
 
 from __future__ import annotations
 
@@ -97,35 +98,29 @@ def _constraint_matrix(p: int) -> np.ndarray:
     return np.array([[1.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
 
 
-def _in_domain(prob: JointProblem, x: np.ndarray, served: np.ndarray) -> np.ndarray:
-    pos = np.all(x > 0, axis=-1)
-    return np.where(served, pos, True)
+class _BlockModel:
+    """The Newton direction of :func:`_newton` from :func:`_evaluate`: per-loop ``p x p``
+    Hessian blocks inverted by batched linear algebra and an ``m x m`` Schur complement
+    (any p; the shared-CPU path)."""
 
+    def __init__(self, prob: JointProblem) -> None:
+        self.prob = prob
+        self.p = 3 if prob.cpu_shared else 2
+        self.e = _constraint_matrix(self.p)
 
-def _newton(
-    prob: JointProblem, x: np.ndarray, served: np.ndarray, max_iter: int = 100
-) -> tuple[np.ndarray, np.ndarray, int]:
-    """Feasible-start equality-constrained Newton over the served loops of each cell.
+    def evaluate(self, *x: np.ndarray, derivatives: bool):
+        """:func:`_evaluate` at the coordinates ``x`` (each ``(N, K)``)."""
+        return _evaluate(self.prob, np.stack(x, axis=-1), derivatives=derivatives)
 
-    ``x`` must satisfy the coupling constraints with equality over served loops and lie in
-    the domain. Returns the optimum, the prices (N, m) in normalized units and the
-    iteration count.
-    """
-    p = x.shape[-1]
-    e = _constraint_matrix(p)
-    m = e.shape[0]
-    n_cells = x.shape[0]
-    nu = np.zeros((n_cells, m))
-    active = np.any(served, axis=1)
-    done = ~active
-    eye = np.eye(p)
-    it = 0
-    while it < max_iter:
-        it += 1
-        c, _, grad, hess = _evaluate(prob, x)
-        sm = served[..., None]
-        grad = np.where(sm, grad, 0.0)
-        hess = np.where(sm[..., None], hess, eye)
+    def direction(self, ev, served: np.ndarray | None, active: np.ndarray):
+        """Newton step (per coordinate), prices ``(N, m)`` and decrement at evaluation
+        ``ev``; ``served`` masks the unserved loops (None: every loop is served)."""
+        _, _, grad, hess = ev
+        p, e = self.p, self.e
+        eye = np.eye(p)
+        if served is not None:
+            grad = np.where(served[..., None], grad, 0.0)
+            hess = np.where(served[..., None, None], hess, eye)
         # A loop whose cost underflowed (margins of thousands of bits) has a zero Hessian:
         # a relative-plus-tiny ridge keeps the block invertible (it then yields bandwidth).
         ridge = 1e-12 * np.trace(hess, axis1=-2, axis2=-1) + 1e-300
@@ -134,65 +129,26 @@ def _newton(
         hinv = np.linalg.inv(hess)
         hinv_et = hinv @ e.T  # (N, K, p, m)
         schur = np.einsum("ip,nkpj->nkij", e, hinv_et)
-        schur = np.where(served[..., None, None], schur, 0.0).sum(axis=1)  # (N, m, m)
         rhs = np.einsum("nkpj,nkp->nkj", hinv_et, grad)
-        rhs = np.where(served[..., None], rhs, 0.0).sum(axis=1)  # (N, m)
+        if served is not None:
+            schur = np.where(served[..., None, None], schur, 0.0)
+            rhs = np.where(served[..., None], rhs, 0.0)
         # Cells without any served loop have a zero Schur block: keep them inert.
-        schur = np.where(active[:, None, None], schur, np.eye(m))
-        nu_new = -np.linalg.solve(schur, rhs[..., None])[..., 0]
-        step = -np.einsum("nkpq,nkq->nkp", hinv, grad + nu_new[:, None, :] @ e)
-        step = np.where(sm, step, 0.0)
+        m = e.shape[0]
+        schur = np.where(active[:, None, None], schur.sum(axis=1), np.eye(m))
+        nu = -np.linalg.solve(schur, rhs.sum(axis=1)[..., None])[..., 0]
+        step = -np.einsum("nkpq,nkq->nkp", hinv, grad + nu[:, None, :] @ e)
+        if served is not None:
+            step = np.where(served[..., None], step, 0.0)
         decrement = -np.einsum("nkp,nkp->n", grad, step)
-        f0 = np.where(served, c, 0.0).sum(axis=1)
-        # A start outside the domain (a served set that does not fit) cannot move: stop it.
-        newly = ((decrement <= 2.0 * _NEWTON_TOL * np.abs(f0)) | ~np.isfinite(f0)) & ~done
-        if np.any(newly):
-            # Polish: one more full Newton step squares the (already tiny) KKT residual;
-            # keep it where it stays in the domain and does not raise f beyond rounding.
-            x_pol = x + step
-            c_pol, _ = _evaluate(prob, x_pol, derivatives=False)
-            f_pol = np.where(served, c_pol, 0.0).sum(axis=1)
-            ok_pol = (
-                newly
-                & np.all(_in_domain(prob, x_pol, served), axis=1)
-                & (f_pol <= f0 + 1e-14 * np.abs(f0))
-            )
-            x = np.where(ok_pol[:, None, None], x_pol, x)
-            nu = np.where(newly[:, None], nu_new, nu)
-            done |= newly
-        if np.all(done):
-            break
-        t = np.where(done, 0.0, 1.0)
-        for _ in range(60):
-            x_try = x + t[:, None, None] * step
-            c_try, _ = _evaluate(prob, x_try, derivatives=False)
-            ok_dom = np.all(_in_domain(prob, x_try, served), axis=1)
-            f_try = np.where(served, c_try, 0.0).sum(axis=1)
-            # Near the optimum f changes at rounding level, where Armijo cannot tell: take
-            # the full (quadratically convergent) step if f does not rise beyond rounding.
-            near = decrement <= 1e-10 * np.abs(f0)
-            armijo = f_try <= f0 - _ARMIJO * t * decrement
-            rounding = near & (f_try <= f0 + 1e-13 * np.abs(f0))
-            ok = ok_dom & np.isfinite(f_try) & (armijo | rounding)
-            ok |= t == 0
-            if np.all(ok):
-                break
-            t = np.where(ok, t, 0.5 * t)
-        # No acceptable step at all: the cell is at its optimum to rounding.
-        stalled = ~ok | (t == 0)
-        nu = np.where((stalled & ~done)[:, None], nu_new, nu)
-        done |= stalled
-        t = np.where(ok, t, 0.0)
-        x = x + t[:, None, None] * step
-    else:
-        nu = np.where(done[:, None], nu, nu_new)
-    return x, nu, it
+        return tuple(np.moveaxis(step, -1, 0)), nu, decrement
 
 
 class _BandwidthModel:
     """:func:`_evaluate` for per-loop CPU (p = 2) over separate UL/DL arrays ``(N, K)``,
     the same formulas with the 2x2 Hessian written out and the per-loop constants
-    precomputed (no stacking, no batched linear algebra: the K = 1024 hot path)."""
+    precomputed, and the Newton direction of :func:`_newton` in closed form (no stacking,
+    no batched linear algebra: the K = 1024 hot path)."""
 
     def __init__(self, prob: JointProblem) -> None:
         self.b = prob.bandwidth_hz[:, None]
@@ -236,50 +192,23 @@ class _BandwidthModel:
         ogv = outer * gv
         return c, d, scale * gu, scale * gv, ogu * gu + scale * hu, ogu * gv, ogv * gv + scale * hv
 
-
-def _newton_bandwidth(
-    prob: JointProblem, x: np.ndarray, served: np.ndarray, max_iter: int = 100
-) -> tuple[np.ndarray, np.ndarray, int]:
-    """:func:`_newton` for per-loop CPU (one coupling constraint, 2x2 blocks in closed
-    form): the same iteration, step rule, stopping rule and polish."""
-    model = _BandwidthModel(prob)
-    # Masks only where some loop is not served (usually every loop is).
-    masked = not bool(np.all(served))
-
-    def sel(a: np.ndarray, fill: float) -> np.ndarray:
-        return np.where(served, a, fill) if masked else a
-
-    xu = sel(x[..., 0], 0.0)
-    xd = sel(x[..., 1], 0.0)
-    n_cells = x.shape[0]
-    nu = np.zeros(n_cells)
-    nu_new = nu
-    active = np.any(served, axis=1)
-    done = ~active
-    it = 0
-
-    def cell_cost(c_: np.ndarray, xu_: np.ndarray, xd_: np.ndarray):
-        pos = (xu_ > 0) & (xd_ > 0)
-        dom = np.all(~served | pos, axis=1) if masked else np.all(pos, axis=1)
-        return sel(c_, 0.0).sum(axis=1), dom
-
-    ev = model.evaluate(xu, xd, True)
-    while it < max_iter:
-        it += 1
-        c, _, g1, g2, h11, h12, h22 = ev
+    @staticmethod
+    def direction(ev, served: np.ndarray | None, active: np.ndarray):
+        """:meth:`_BlockModel.direction` with the 2x2 blocks inverted in closed form."""
+        _, _, g1, g2, h11, h12, h22 = ev
         ridge = 1e-12 * (h11 + h22) + 1e-300
         h11 = h11 + ridge
         h22 = h22 + ridge
         # A block that is not finite (an unserved loop, an overflow) is replaced by I.
         ok_h = np.isfinite(h11 + h12 + h22)
-        if masked:
+        if served is not None:
             ok_h &= served
-        if not np.all(ok_h):
+            g1 = np.where(served, g1, 0.0)
+            g2 = np.where(served, g2, 0.0)
+        if not ok_h.all():
             h11 = np.where(ok_h, h11, 1.0)
             h22 = np.where(ok_h, h22, 1.0)
             h12 = np.where(ok_h, h12, 0.0)
-        g1 = sel(g1, 0.0)
-        g2 = sel(g2, 0.0)
         # H^-1 = adj(H) / det(H), with det taken of H / tr(H) (a cost that underflowed
         # has a Hessian of ~1e-300, whose plain determinant would underflow to 0).
         inv_tr = 1.0 / (h11 + h22)
@@ -287,57 +216,106 @@ def _newton_bandwidth(
         inv_det = inv_tr / (h11 * h22 - h12 * h12)
         a1 = (h22 - h12) * inv_det  # H^-1 1
         a2 = (h11 - h12) * inv_det
-        schur = sel(a1 + a2, 0.0).sum(axis=1)
-        rhs = sel(a1 * g1 + a2 * g2, 0.0).sum(axis=1)
-        nu_new = np.where(active, -rhs / np.where(active, schur, 1.0), 0.0)
-        p1 = g1 + nu_new[:, None]
-        p2 = g2 + nu_new[:, None]
-        s1 = sel((h12 * p2 - h22 * p1) * inv_det, 0.0)
-        s2 = sel((h12 * p1 - h11 * p2) * inv_det, 0.0)
-        decrement = -(g1 * s1 + g2 * s2).sum(axis=1)
+        schur, rhs = a1 + a2, a1 * g1 + a2 * g2
+        if served is not None:
+            schur = np.where(served, schur, 0.0)
+            rhs = np.where(served, rhs, 0.0)
+        nu = np.where(active, -rhs.sum(axis=1) / np.where(active, schur.sum(axis=1), 1.0), 0.0)
+        p1 = g1 + nu[:, None]
+        p2 = g2 + nu[:, None]
+        s1 = (h12 * p2 - h22 * p1) * inv_det
+        s2 = (h12 * p1 - h11 * p2) * inv_det
+        if served is not None:
+            s1 = np.where(served, s1, 0.0)
+            s2 = np.where(served, s2, 0.0)
+        return (s1, s2), nu[:, None], -(g1 * s1 + g2 * s2).sum(axis=1)
+
+
+def _newton(
+    prob: JointProblem,
+    x: np.ndarray,
+    served: np.ndarray,
+    max_iter: int = 100,
+    model: _BlockModel | _BandwidthModel | None = None,
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """Feasible-start equality-constrained Newton over the served loops of each cell.
+
+    ``x`` (N, K, p) must satisfy the coupling constraints with equality over served loops
+    and lie in the domain. Returns the optimum, the prices (N, m) in normalized units and
+    the iteration count. ``model`` computes the direction: by default the closed form for
+    per-loop CPU (:class:`_BandwidthModel`), else the batched blocks (:class:`_BlockModel`).
+    The coordinates are kept as separate ``(N, K)`` arrays (no stacking in the loop).
+    """
+    if model is None:
+        model = _BlockModel(prob) if prob.cpu_shared else _BandwidthModel(prob)
+    # Masks only where some loop is not served (usually every loop is).
+    mask = None if served.all() else served
+
+    def sel(a: np.ndarray) -> np.ndarray:
+        return a if mask is None else np.where(mask, a, 0.0)
+
+    def cell_cost(c_: np.ndarray, x_: tuple[np.ndarray, ...]):
+        pos = x_[0] > 0
+        for a in x_[1:]:
+            pos &= a > 0
+        if mask is not None:
+            pos |= ~mask
+        return sel(c_).sum(axis=1), pos.all(axis=1)
+
+    xs = tuple(sel(x[..., i]) for i in range(x.shape[-1]))
+    active = served.any(axis=1)
+    done = ~active
+    nu = nu_new = np.zeros((x.shape[0], _constraint_matrix(x.shape[-1]).shape[0]))
+    it = 0
+    ev = model.evaluate(*xs, derivatives=True)
+    while it < max_iter:
+        it += 1
+        step, nu_new, decrement = model.direction(ev, mask, active)
         stuck = ~np.isfinite(decrement)
-        if np.any(stuck):
+        if stuck.any():
             # A start outside the domain (a served set that does not fit): it stays put.
-            s1 = np.where(stuck[:, None], 0.0, s1)
-            s2 = np.where(stuck[:, None], 0.0, s2)
+            step = tuple(np.where(stuck[:, None], 0.0, s) for s in step)
             decrement = np.where(stuck, 0.0, decrement)
-        f0 = sel(c, 0.0).sum(axis=1)
+        f0 = sel(ev[0]).sum(axis=1)
         newly = ((decrement <= 2.0 * _NEWTON_TOL * np.abs(f0)) | ~np.isfinite(f0)) & ~done
-        if np.any(newly):
-            xu_p, xd_p = xu + s1, xd + s2
-            f_pol, dom = cell_cost(model.evaluate(xu_p, xd_p, False)[0], xu_p, xd_p)
+        if newly.any():
+            # Polish: one more full Newton step squares the (already tiny) KKT residual;
+            # keep it where it stays in the domain and does not raise f beyond rounding.
+            x_p = tuple(a + s for a, s in zip(xs, step, strict=True))
+            f_pol, dom = cell_cost(model.evaluate(*x_p, derivatives=False)[0], x_p)
             ok_pol = (newly & dom & (f_pol <= f0 + 1e-14 * np.abs(f0)))[:, None]
-            xu = np.where(ok_pol, xu_p, xu)
-            xd = np.where(ok_pol, xd_p, xd)
-            nu = np.where(newly, nu_new, nu)
+            xs = tuple(np.where(ok_pol, a, b) for a, b in zip(x_p, xs, strict=True))
+            nu = np.where(newly[:, None], nu_new, nu)
             done |= newly
-        if np.all(done):
+        if done.all():
             break
-        # The full step is evaluated with derivatives: when it is accepted (nearly always)
-        # that evaluation is the next iteration's.
+        # Backtracking from the full step, evaluated with derivatives: when it is accepted
+        # (nearly always) that evaluation is the next iteration's.
         t = np.where(done, 0.0, 1.0)
         near = decrement <= 1e-10 * np.abs(f0)
-        xu_t, xd_t = xu + t[:, None] * s1, xd + t[:, None] * s2
-        ev_t = model.evaluate(xu_t, xd_t, True)
+        x_t = tuple(a + t[:, None] * s for a, s in zip(xs, step, strict=True))
+        ev_t = model.evaluate(*x_t, derivatives=True)
         c_t = ev_t[0]
         for _ in range(60):
-            f_try, dom = cell_cost(c_t, xu_t, xd_t)
+            f_try, dom = cell_cost(c_t, x_t)
+            # Near the optimum f changes at rounding level, where Armijo cannot tell: take
+            # the full (quadratically convergent) step if f does not rise beyond rounding.
             armijo = f_try <= f0 - _ARMIJO * t * decrement
             rounding = near & (f_try <= f0 + 1e-13 * np.abs(f0))
             ok = (dom & np.isfinite(f_try) & (armijo | rounding)) | (t == 0)
-            if np.all(ok):
+            if ok.all():
                 break
             t = np.where(ok, t, 0.5 * t)
-            xu_t, xd_t = xu + t[:, None] * s1, xd + t[:, None] * s2
-            c_t = model.evaluate(xu_t, xd_t, False)[0]
+            x_t = tuple(a + t[:, None] * s for a, s in zip(xs, step, strict=True))
+            c_t = model.evaluate(*x_t, derivatives=False)[0]
             ev_t = None
+        # No acceptable step at all: the cell is at its optimum to rounding.
         stalled = ~ok | (t == 0)
-        nu = np.where(stalled & ~done, nu_new, nu)
+        nu = np.where((stalled & ~done)[:, None], nu_new, nu)
         done |= stalled
         t = np.where(ok, t, 0.0)[:, None]
-        xu = xu + t * s1
-        xd = xd + t * s2
-        ev = ev_t if ev_t is not None else model.evaluate(xu, xd, True)
+        xs = tuple(a + t * s for a, s in zip(xs, step, strict=True))
+        ev = ev_t if ev_t is not None else model.evaluate(*xs, derivatives=True)
     else:
-        nu = np.where(done, nu, nu_new)
-    return np.stack([xu, xd], axis=-1), nu[:, None], it
+        nu = np.where(done[:, None], nu, nu_new)
+    return np.stack(xs, axis=-1), nu, it

@@ -9,7 +9,8 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from baselines.requirement import penalty_task_bits
-from sc3env.config import LoopConfig
+from sc3env.config import LoopConfig, loop_array
+from sc3env.link import snr_coefficient_hz
 
 __all__ = ["JointProblem", "JointSolution", "loop_parameter_arrays"]
 
@@ -35,7 +36,7 @@ _LOOP_FIELDS = (
 
 def loop_parameter_arrays(loops: Sequence[LoopConfig]) -> dict[str, np.ndarray]:
     """The per-loop numbers the joint problem reads, as ``(K,)`` arrays (cacheable)."""
-    return {f: np.array([getattr(lp, f) for lp in loops], dtype=float) for f in _LOOP_FIELDS}
+    return {f: loop_array(loops, f) for f in _LOOP_FIELDS}
 
 
 @dataclass(frozen=True)
@@ -154,8 +155,8 @@ class JointProblem:
                 + 2.0 * _LN2 * arr["log2_det_a"] / arr["n_state"]
             )
         return cls(
-            c_ul_hz=arr["power_ul_w"] * g_u / arr["noise_w_per_hz"],
-            c_dl_hz=arr["power_dl_w"] * g_d / arr["noise_w_per_hz"],
+            c_ul_hz=snr_coefficient_hz(arr["power_ul_w"], g_u, arr["noise_w_per_hz"]),
+            c_dl_hz=snr_coefficient_hz(arr["power_dl_w"], g_d, arr["noise_w_per_hz"]),
             rho=arr["rho"],
             alpha_cycles_per_bit=arr["alpha_cycles_per_bit"],
             cycle_s=arr["cycle_s"],

@@ -64,7 +64,7 @@ from sc3env.config import LoopConfig, loop_array
 from sc3env.control import dynamic_entropy_step
 from sc3env.cycle import optimal_times
 from sc3env.env import MultiLoopEnv
-from sc3env.link import rate_bps
+from sc3env.link import rate_bps, snr_coefficient_hz
 
 __all__ = [
     "MPC",
@@ -205,8 +205,8 @@ class SequentialProblem:
         n0 = arr("noise_w_per_hz")
         weight = arr("n_state") * arr("det_m_root") * arr("noise_entropy_power")
         return cls(
-            c_ul_hz=arr("power_ul_w") * g_u / n0,
-            c_dl_hz=arr("power_dl_w") * g_d / n0,
+            c_ul_hz=snr_coefficient_hz(arr("power_ul_w"), g_u, n0),
+            c_dl_hz=snr_coefficient_hz(arr("power_dl_w"), g_d, n0),
             rho=arr("rho"),
             alpha_cycles_per_bit=arr("alpha_cycles_per_bit"),
             cycle_s=arr("cycle_s"),

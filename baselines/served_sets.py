@@ -16,7 +16,6 @@ from baselines.joint_newton import (
     _evaluate,
     _gamma,
     _newton,
-    _newton_bandwidth,
 )
 from baselines.joint_problem import JointProblem, JointSolution, _penalty_task_bits, _repeat_cells
 from baselines.p3 import solve_p3
@@ -94,10 +93,7 @@ def _solve_served(
 ) -> tuple[np.ndarray, ...]:
     """Convex solve for given served sets from :func:`_start_point` (``req``: requirements
     at the served set's CPU shares, computed here unless given)."""
-    x0 = _start_point(prob, served, req)
-    if not prob.cpu_shared:
-        return _newton_bandwidth(prob, x0, served)
-    return _newton(prob, x0, served)
+    return _newton(prob, _start_point(prob, served, req), served)
 
 
 def _start_point(
@@ -181,57 +177,30 @@ def _enumerate_served(
     return x[pick], nu[pick], served[pick], it
 
 
-def _alone_cost(prob: JointProblem) -> np.ndarray:
-    """Each loop's cost with the whole cell to itself: a lower bound on its cost anywhere."""
-    everything = np.ones(prob.shape, dtype=bool)
-    x = _split_point(
-        prob,
-        everything,
-        np.broadcast_to(prob.bandwidth_hz[:, None], prob.shape),
-        np.ones(prob.shape) if prob.cpu_shared else None,
-    )
-    return _evaluate(prob, x, derivatives=False)[0]
-
-
 def _drop_bounds(
-    prob: JointProblem,
-    allowed: np.ndarray,
-    x: np.ndarray,
-    nu: np.ndarray,
-    served: np.ndarray,
-    best: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray]:
-    """``(base, d)`` with: any solution that gives up the set ``Z`` of allowed loops costs at
-    least ``base + sum_{j in Z} d_j``.
+    prob: JointProblem, x: np.ndarray, nu: np.ndarray, served: np.ndarray
+) -> np.ndarray:
+    """``d`` with: where the root serves every allowed loop (``served``), any solution that
+    gives up the set ``Z`` of them costs at least ``best + sum_{j in Z} d_j`` (tangent bound).
 
-    Tangent bound (when the root serves every allowed loop): each cost is convex in its
-    resources, so ``c_k(r_k) >= c_k(r*_k) - nu^T (r_k - r*_k)`` at the root optimum ``r*``,
-    whose gradients are ``-nu`` (KKT). Giving up ``Z`` frees ``sum_{j in Z} r*_j``, so the
-    others cost at least their root cost minus ``nu^T`` that: ``base = best_root``,
-    ``d_j = P_j - c*_j - nu^T r*_j`` (may be negative). Otherwise the cruder bound
-    ``base = sum_allowed alone_j + sum_not_allowed P_j``, ``d_j = P_j - alone_j > 0``.
+    Each cost is convex in its resources, so ``c_k(r_k) >= c_k(r*_k) - nu^T (r_k - r*_k)``
+    at the root optimum ``r*``, whose gradients are ``-nu`` (KKT). Giving up ``Z`` frees
+    ``sum_{j in Z} r*_j``, so the others cost at least their root cost minus ``nu^T`` that:
+    ``d_j = P_j - c*_j - nu^T r*_j`` (may be negative; ``inf`` for unserved loops). Other
+    cells get their bounds from the dual (:func:`_dual_drop_bounds`).
     """
-    pen = prob.penalty
     c, _ = _cost_and_bits(prob, x)
     e = _constraint_matrix(x.shape[-1])
     priced = np.where(served, c, 0.0) + np.einsum("nkp,mp,nm->nk", x, e, np.maximum(nu, 0.0))
-    tangent = (served == allowed).all(axis=1)
-    base = best.copy()
-    d = np.where(allowed, pen - priced, np.inf)
-    crude = np.flatnonzero(~tangent)
-    if crude.size:
-        alone = _alone_cost(_repeat_cells(prob, crude))
-        ok = allowed[crude]
-        base[crude] = np.where(ok, alone, pen[crude]).sum(axis=1)
-        d[crude] = np.where(ok, pen[crude] - alone, np.inf)
-    return base, d
+    return np.where(served, prob.penalty - priced, np.inf)
 
 
 def _dual_drop_bounds(
     prob: JointProblem, allowed: np.ndarray, req: _Requirement, nu: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """``(base, d)`` as in :func:`_drop_bounds`, from the dual at its best price: a solution
-    that gives up the set ``Z`` costs at least ``d(lam) + sum_{j served at lam, in Z}
+    """``(base, d)`` with: any solution that gives up the set ``Z`` of allowed loops costs at
+    least ``base + sum_{j in Z} d_j``, from the dual at its best price: a solution that gives
+    up ``Z`` costs at least ``d(lam) + sum_{j served at lam, in Z}
     (P_j - psi_j) + sum_{j not served at lam, not in Z} (psi_j - P_j)``, which is
     ``base + sum_{j in Z} d_j`` with ``d_j = P_j - psi_j`` and ``base = d(lam) +
     sum_{not served} (psi_j - P_j)`` (every term is a per-loop minimum of the Lagrangian
@@ -264,7 +233,8 @@ def _branch_and_bound(
 ) -> tuple[np.ndarray, ...]:
     """Best-first search over the set ``Z`` of given-up loops, per open cell.
 
-    With the bound ``base + sum_{j in Z} d_j`` (:func:`_drop_bounds`; ``d`` may be negative),
+    With the bound ``base + sum_{j in Z} d_j`` (:func:`_dual_drop_bounds`, or the tangent
+    bound of :func:`_drop_bounds` with ``base`` the root's cost; ``d`` may be negative),
     write ``Z = T xor F`` with ``F = {d < 0}``: the bound is ``base + sum_F d + sum_T |d|``,
     and sets ``T`` are generated in increasing order of ``sum_T |d|`` (the classic successor
     rule on sorted weights). Each set is solved exactly (convex) until the next bound
@@ -338,8 +308,9 @@ def _branch_and_bound(
             if val[i] < best[cell]:
                 best[cell] = val[i]
                 x[cell], nu[cell], served[cell] = xc[i], nuc[i], cands[i]
-        if np.isfinite(next_bound):
-            gap[cell] = max(0.0, best[cell] - next_bound)
+        # A bound within rounding of the incumbent proves it (the stopping rule above).
+        if next_bound < best[cell] - 1e-12 * abs(best[cell]):
+            gap[cell] = best[cell] - next_bound
     return x, nu, served, gap, it
 
 

@@ -358,7 +358,7 @@ def test_bandwidth_for_task_bits_meets_target_exactly() -> None:
 def test_bandwidth_newton_equals_general_newton() -> None:
     """The closed-form 2x2 Newton path (per-loop CPU) and the general batched-linear-algebra
     path reach the same optimum and price from the same start."""
-    from baselines.joint_newton import _newton, _newton_bandwidth
+    from baselines.joint_newton import _BlockModel, _newton
     from baselines.served_sets import _start_point
 
     rng = np.random.default_rng(11)
@@ -370,8 +370,8 @@ def test_bandwidth_newton_equals_general_newton() -> None:
             c0, _ = _evaluate(prob, x0, derivatives=False)
         assert np.all(np.isfinite(c0[served]))  # the start is inside the domain
         with np.errstate(all="ignore"):
-            xa, nua, _ = _newton(prob, x0, served)
-            xb, nub, _ = _newton_bandwidth(prob, x0, served)
+            xa, nua, _ = _newton(prob, x0, served, model=_BlockModel(prob))
+            xb, nub, _ = _newton(prob, x0, served)
         np.testing.assert_allclose(xb, xa, rtol=1e-7, atol=1e-12)
         np.testing.assert_allclose(nub, nua, rtol=1e-6)
 

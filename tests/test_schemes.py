@@ -172,3 +172,27 @@ def test_vector_env_batch() -> None:
         obs1, _ = env.reset(seed=i)
         a1, _ = JointOptimal(env).predict(obs1)
         np.testing.assert_allclose(action[i], a1, atol=1e-6)
+
+
+def test_every_layer_computes_the_same_snr_coefficient() -> None:
+    # One formula (sc3env.link.snr_coefficient_hz): the env's c = g (P/N0), the joint
+    # problem's and the schemes' agree to the bit on a cell's current gains.
+    from baselines.joint import JointProblem
+    from baselines.schemes import _snr, read_cell_state
+    from sc3env.constants import LoopConstants
+
+    env = gym.make("sc3env/MultiLoop-v0", scenario="dense")
+    env.reset(seed=11)
+    env.step(env.action_space.sample())
+    core = env.unwrapped
+    g_u, g_d = np.asarray(core.current_gain_ul), np.asarray(core.current_gain_dl)
+    per_gain = LoopConstants.from_scenario(core.scenario).snr_per_gain_hz  # the env's factor
+    k = g_u.size
+    env_c = (g_u * per_gain[:k], g_d * per_gain[k:])
+    prob = JointProblem.from_loops(
+        core.loops, bandwidth_hz=core.scenario.bandwidth_hz, gain_ul=g_u, gain_dl=g_d
+    )
+    c_u, c_d = _snr(read_cell_state(env))
+    for got in ((prob.c_ul_hz, prob.c_dl_hz), (c_u, c_d)):
+        np.testing.assert_array_equal(np.reshape(got[0], -1), env_c[0])
+        np.testing.assert_array_equal(np.reshape(got[1], -1), env_c[1])
