@@ -29,11 +29,14 @@ Method. For a fixed served set, a feasible-start primal-dual Newton method on th
 (Boyd & Vandenberghe, Alg. 10.2), vectorized over loops and over a batch of cells: each loop
 contributes a 2x2 (3x3 with CPU) Hessian block; the coupling enters through a 1x1 (2x2)
 Schur complement whose solution is the bandwidth (CPU) price. Backtracking keeps every
-iterate in the stable domain. It stops at Newton decrement ``lambda^2/2 <= 1e-15 f``, then
-takes one polishing step. With per-loop CPU the 2x2 blocks are inverted in closed form
+iterate in the stable domain. It stops at Newton decrement ``lambda^2/2 <= 1e-10 f``, then
+takes one polishing step (which squares the residual: the objective is exact to rounding).
+With per-loop CPU the 2x2 blocks are inverted in closed form
 (:class:`_BandwidthModel`), otherwise by batched linear algebra (:class:`_BlockModel`), in
 one iteration (:func:`_newton`). The start gives each served loop the bandwidth it needs to
-beat its penalty plus an equal part of the rest, which lies strictly inside the domain.
+beat its penalty plus an equal part of the rest, which lies strictly inside the domain;
+with per-loop CPU two closed-form steps on exponential models of the loops' marginal costs
+(:func:`baselines.joint_newton._marginal_start`) then bring it close to the optimum.
 That requirement is the convex problem ``min B_u + B_d`` s.t.
 ``1/(rho R_u) + 1/R_d <= T/D - alpha/(rho f)``, whose KKT system (equal marginals, target
 met) is solved by a 2-D Newton method in ``(log B_u, log B_d)`` (:func:`_requirement_newton`,
@@ -153,14 +156,14 @@ def _solve_joint(prob: JointProblem) -> JointSolution:
         if prob.cpu_shared:
             # Fewer served loops get more CPU each: requirements only drop, all still fit.
             req = _required_bandwidth(prob, _cpu_share(prob, served))
-    x, nu, it = _solve_served(prob, served, req)
-    cost, _ = _objective(prob, x, served)
+    x, nu, it, cd = _solve_served(prob, served, req, return_eval=True)
+    cost, _ = _objective(prob, x, served, cd)
     gap = np.zeros(n)
     if np.all(np.isfinite(prob.penalty)):
         best = cost.sum(axis=1)
         # The tangent bound holds where the root serves every allowed loop.
         tangent = (served == allowed).all(axis=1)
-        d_drop = _drop_bounds(prob, x, nu, served)
+        d_drop = _drop_bounds(prob, x, nu, served, cd[0])
         # Proven when no set of given-up loops has a bound below the root's cost: the
         # lowest bound is best + (sum of the negative d_j), or best + min d if none is.
         finite = np.isfinite(d_drop)
@@ -178,6 +181,7 @@ def _solve_joint(prob: JointProblem) -> JointSolution:
             )
             x[open_cells], nu[open_cells], served[open_cells] = xs, nus, ss
             it += it_e
+            cd = None
         elif open_cells.size:
             # Best-first search over the served sets that a Lagrangian bound lets through:
             # the dual at its maximizing price (the tangent bounds above are the dual at the
@@ -205,4 +209,5 @@ def _solve_joint(prob: JointProblem) -> JointSolution:
             x[open_cells], nu[open_cells], served[open_cells] = xs, nus, ss
             gap[open_cells] = gs
             it += it_bb
-    return _solution(prob, x, nu, served, gap, it)
+            cd = None
+    return _solution(prob, x, nu, served, gap, it, cd)

@@ -13,7 +13,7 @@ from baselines.p3 import inverse_rate_derivatives
 
 _LN2 = float(np.log(2.0))
 _ARMIJO = 0.1
-_NEWTON_TOL = 1e-15
+_NEWTON_TOL = 1e-10
 
 
 # --------------------------------------------------------------------------------------
@@ -151,46 +151,45 @@ class _BandwidthModel:
     no batched linear algebra: the K = 1024 hot path)."""
 
     def __init__(self, prob: JointProblem) -> None:
-        self.b = prob.bandwidth_hz[:, None]
-        self.b2 = self.b * self.b
-        self.c_u, self.c_d = prob.c_ul_hz, prob.c_dl_hz
-        self.w_u = _LN2 / prob.rho
-        self.gam = _gamma(prob, None)[0]
+        b = prob.bandwidth_hz[:, None]
+        # In x = B / B_max: R_u ln 2 / B_max = x_u log1p(k_u / x_u) with k_u = c_u / B_max.
+        self.k_u, self.k_d = prob.c_ul_hz / b, prob.c_dl_hz / b
+        self.w_u = _LN2 / (prob.rho * b)
+        self.w_d = _LN2 / b
+        self.gam = prob.alpha_cycles_per_bit / (prob.rho * prob.cpu_hz)  # _gamma's
         self.t = prob.cycle_s
         self.cost = _CostOfBits(prob)
 
     def evaluate(self, xu: np.ndarray, xd: np.ndarray, derivatives: bool):
         """``(c, d)`` or ``(c, d, g_u, g_d, h_uu, h_ud, h_dd)`` at ``x = (xu, xd)``."""
-        b = self.b
-        bu, bd = xu * b, xd * b
-        c_u, c_d = self.c_u, self.c_d
-        lg_u, lg_d = np.log1p(c_u / bu), np.log1p(c_d / bd)
-        inv_u = 1.0 / (bu * lg_u)  # 1 / (R_u ln 2)
-        inv_d = 1.0 / (bd * lg_d)
+        k_u, k_d = self.k_u, self.k_d
+        lg_u, lg_d = np.log1p(k_u / xu), np.log1p(k_d / xd)
+        inv_u = 1.0 / (xu * lg_u)  # B_max / (R_u ln 2)
+        inv_d = 1.0 / (xd * lg_d)
         u = self.w_u * inv_u
-        v = _LN2 * inv_d
+        v = self.w_d * inv_d
         g_tot = u + v
         g_tot += self.gam
-        t = self.t
-        d = t / g_tot
+        d = self.t / g_tot
         c, c1, c2 = self.cost(d)
         if not derivatives:
             return c, d
-        q_u, q_d = c_u / (bu + c_u), c_d / (bd + c_d)
+        q_u, q_d = k_u / (xu + k_u), k_d / (xd + k_d)
         r1_u, r1_d = lg_u - q_u, lg_d - q_d  # R' ln 2
-        # u' b = -u R'/R b, u'' b^2 = u (2 R'^2 - R R'')/R^2 b^2 (R'' ln 2 = -q^2/B).
+        # -du/dx = u R'/R, d2u/dx2 = u (2 R'^2 - R R'')/R^2 (R'' ln 2 = -q^2/B), in x.
         ui, vi = u * inv_u, v * inv_d
-        gu = -ui * r1_u * b
-        gv = -vi * r1_d * b
-        hu = (2.0 * r1_u * r1_u + lg_u * q_u * q_u) * ui * inv_u * self.b2
-        hv = (2.0 * r1_d * r1_d + lg_d * q_d * q_d) * vi * inv_d * self.b2
+        gu = ui * r1_u
+        gv = vi * r1_d
+        hu = (2.0 * r1_u * r1_u + lg_u * q_u * q_u) * ui * inv_u
+        hv = (2.0 * r1_d * r1_d + lg_d * q_d * q_d) * vi * inv_d
+        # D = T/G: dD = -(T/G^2) dG, d2D = 2 T/G^3 dG dG^T - (T/G^2) d2G.
         inv_g = 1.0 / g_tot
-        td = t * inv_g * inv_g  # T / G^2
-        scale = -c1 * td
+        td = d * inv_g  # T / G^2
+        c1td = c1 * td
         outer = (c2 * td + 2.0 * c1 * inv_g) * td
         ogu = outer * gu
         ogv = outer * gv
-        return c, d, scale * gu, scale * gv, ogu * gu + scale * hu, ogu * gv, ogv * gv + scale * hv
+        return c, d, c1td * gu, c1td * gv, ogu * gu - c1td * hu, ogu * gv, ogv * gv - c1td * hv
 
     @staticmethod
     def direction(ev, served: np.ndarray | None, active: np.ndarray):
@@ -220,7 +219,10 @@ class _BandwidthModel:
         if served is not None:
             schur = np.where(served, schur, 0.0)
             rhs = np.where(served, rhs, 0.0)
-        nu = np.where(active, -rhs.sum(axis=1) / np.where(active, schur.sum(axis=1), 1.0), 0.0)
+        if active.all():
+            nu = -rhs.sum(axis=1) / schur.sum(axis=1)
+        else:
+            nu = np.where(active, -rhs.sum(axis=1) / np.where(active, schur.sum(axis=1), 1.0), 0.0)
         p1 = g1 + nu[:, None]
         p2 = g2 + nu[:, None]
         s1 = (h12 * p2 - h22 * p1) * inv_det
@@ -231,13 +233,61 @@ class _BandwidthModel:
         return (s1, s2), nu[:, None], -(g1 * s1 + g2 * s2).sum(axis=1)
 
 
+def _marginal_start(model: _BandwidthModel, xs: tuple[np.ndarray, ...], ev, mask):
+    """A better start for :func:`_newton` (every loop served, per-loop CPU): each loop's
+    marginal cost along its total bandwidth ``w`` (at its split) modelled as exponential,
+    ``m(w) = m0 exp(-kappa (w - w0))`` (exact for the dynamic cost at fixed spectral
+    efficiency, far closer than Newton's quadratic model for the stationary one), and the
+    price equalizing the modelled marginals with the bandwidths summing to the cell, in
+    closed form. Kept per cell where it lowers a finite cost; else the given start. ``mask``:
+    the served loops (None: all); the others stay at 0."""
+    xu, xd = xs
+    c, _, g1, g2, h11, h12, h22 = ev
+    w = xu + xd
+    phi = xu / w
+    psi = 1.0 - phi
+    m0 = -(g1 * phi + g2 * psi)
+    ik = m0 / ((h11 * phi + 2.0 * h12 * psi) * phi + h22 * psi * psi)  # 1 / kappa
+    lm = np.log(m0)
+    if mask is not None:
+        ik = np.where(mask, ik, 0.0)
+        lm = np.where(mask, lm, 0.0)
+    price = ((w + lm * ik).sum(axis=1) - 1.0) / ik.sum(axis=1)
+    w_new = w + (lm - price[:, None]) * ik
+    w_new *= 1.0 / w_new.sum(axis=1, keepdims=True)
+    x_new = (w_new * phi, w_new * psi)
+    if mask is not None:
+        x_new = tuple(np.where(mask, a, 0.0) for a in x_new)
+    ev_new = model.evaluate(*x_new, derivatives=True)
+    if mask is None:
+        f0, f1 = c.sum(axis=1), ev_new[0].sum(axis=1)
+        pos = (w_new > 0).all(axis=1)
+    else:
+        f0 = np.where(mask, c, 0.0).sum(axis=1)
+        f1 = np.where(mask, ev_new[0], 0.0).sum(axis=1)
+        pos = ((w_new > 0) | ~mask).all(axis=1)
+    # A start outside the domain (f0 = inf: a served set that does not fit) stays put.
+    ok = (f1 < f0) & np.isfinite(f0) & np.isfinite(f1) & pos
+    if ok.all():
+        return x_new, ev_new
+    if not ok.any():
+        return xs, ev
+    okc = ok[:, None]
+    return (
+        tuple(np.where(okc, a, b) for a, b in zip(x_new, xs, strict=True)),
+        tuple(np.where(okc, a, b) for a, b in zip(ev_new, ev, strict=True)),
+    )
+
+
 def _newton(
     prob: JointProblem,
     x: np.ndarray,
     served: np.ndarray,
     max_iter: int = 100,
     model: _BlockModel | _BandwidthModel | None = None,
-) -> tuple[np.ndarray, np.ndarray, int]:
+    *,
+    return_eval: bool = False,
+) -> tuple:
     """Feasible-start equality-constrained Newton over the served loops of each cell.
 
     ``x`` (N, K, p) must satisfy the coupling constraints with equality over served loops
@@ -245,6 +295,8 @@ def _newton(
     the iteration count. ``model`` computes the direction: by default the closed form for
     per-loop CPU (:class:`_BandwidthModel`), else the batched blocks (:class:`_BlockModel`).
     The coordinates are kept as separate ``(N, K)`` arrays (no stacking in the loop).
+    ``return_eval``: also return the per-loop ``(cost, D)`` at the returned optimum (as
+    ``model.evaluate`` gives them there, so the caller need not evaluate again).
     """
     if model is None:
         model = _BlockModel(prob) if prob.cpu_shared else _BandwidthModel(prob)
@@ -268,12 +320,19 @@ def _newton(
     nu = nu_new = np.zeros((x.shape[0], _constraint_matrix(x.shape[-1]).shape[0]))
     it = 0
     ev = model.evaluate(*xs, derivatives=True)
+    ev_final = None
+    if isinstance(model, _BandwidthModel) and active.all():
+        # Two model steps bring the start from ~15% above the optimum to a Newton decrement
+        # ~1e-4 of f: about 3 Newton iterations instead of 7.
+        for _ in range(2):
+            xs, ev = _marginal_start(model, xs, ev, mask)
     while it < max_iter:
         it += 1
         step, nu_new, decrement = model.direction(ev, mask, active)
-        stuck = ~np.isfinite(decrement)
-        if stuck.any():
+        finite = np.isfinite(decrement)
+        if not finite.all():
             # A start outside the domain (a served set that does not fit): it stays put.
+            stuck = ~finite
             step = tuple(np.where(stuck[:, None], 0.0, s) for s in step)
             decrement = np.where(stuck, 0.0, decrement)
         f0 = sel(ev[0]).sum(axis=1)
@@ -282,18 +341,27 @@ def _newton(
             # Polish: one more full Newton step squares the (already tiny) KKT residual;
             # keep it where it stays in the domain and does not raise f beyond rounding.
             x_p = tuple(a + s for a, s in zip(xs, step, strict=True))
-            f_pol, dom = cell_cost(model.evaluate(*x_p, derivatives=False)[0], x_p)
+            ev_p = model.evaluate(*x_p, derivatives=False)
+            f_pol, dom = cell_cost(ev_p[0], x_p)
             ok_pol = (newly & dom & (f_pol <= f0 + 1e-14 * np.abs(f0)))[:, None]
             xs = tuple(np.where(ok_pol, a, b) for a, b in zip(x_p, xs, strict=True))
+            if return_eval and (done | newly).all():
+                # (cost, D) at the final iterate: the polished one where kept (a cell done
+                # before has not moved since, so ev is at its iterate).
+                ev_final = tuple(np.where(ok_pol, a, b) for a, b in zip(ev_p, ev[:2], strict=True))
             nu = np.where(newly[:, None], nu_new, nu)
             done |= newly
         if done.all():
             break
         # Backtracking from the full step, evaluated with derivatives: when it is accepted
         # (nearly always) that evaluation is the next iteration's.
+        none_done = not done.any()
         t = np.where(done, 0.0, 1.0)
         near = decrement <= 1e-10 * np.abs(f0)
-        x_t = tuple(a + t[:, None] * s for a, s in zip(xs, step, strict=True))
+        if none_done:  # the same as below with t = 1
+            x_t = tuple(a + s for a, s in zip(xs, step, strict=True))
+        else:
+            x_t = tuple(a + t[:, None] * s for a, s in zip(xs, step, strict=True))
         ev_t = model.evaluate(*x_t, derivatives=True)
         c_t = ev_t[0]
         for _ in range(60):
@@ -305,10 +373,15 @@ def _newton(
             ok = (dom & np.isfinite(f_try) & (armijo | rounding)) | (t == 0)
             if ok.all():
                 break
+            none_done = False  # (the shortcut below is for a full step everywhere)
             t = np.where(ok, t, 0.5 * t)
             x_t = tuple(a + t[:, None] * s for a, s in zip(xs, step, strict=True))
             c_t = model.evaluate(*x_t, derivatives=False)[0]
             ev_t = None
+        if none_done:
+            # Full step accepted everywhere (the common case): what follows reduces to this.
+            xs, ev = x_t, ev_t
+            continue
         # No acceptable step at all: the cell is at its optimum to rounding.
         stalled = ~ok | (t == 0)
         nu = np.where((stalled & ~done)[:, None], nu_new, nu)
@@ -318,4 +391,6 @@ def _newton(
         ev = ev_t if ev_t is not None else model.evaluate(*xs, derivatives=True)
     else:
         nu = np.where(done[:, None], nu, nu_new)
+    if return_eval:
+        return np.stack(xs, axis=-1), nu, it, ev[:2] if ev_final is None else ev_final
     return np.stack(xs, axis=-1), nu, it

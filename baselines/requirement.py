@@ -34,14 +34,15 @@ class _Requirement:
         return _Requirement(self.w[idx], self.bu[idx], self.bd[idx])
 
 
-def _inverse_rate_log_derivatives(b: np.ndarray, c: np.ndarray, weight: np.ndarray | float):
-    """``f = weight/R(B)``, ``f'`` and ``B f''/f'`` (the log-log slope of ``-f'``)."""
+def _inverse_rate_log_derivatives(b: np.ndarray, c: np.ndarray, weight_ln2: np.ndarray | float):
+    """``f = weight/R(B)``, ``f'`` and ``B f''/f'`` (the log-log slope of ``-f'``), given
+    ``weight_ln2 = weight ln 2``."""
     lg = np.log1p(c / b)
     q = c / (b + c)
     rr = b * lg  # R ln 2
     r1 = lg - q  # R' ln 2
     inv = 1.0 / rr
-    f = weight * _LN2 * inv
+    f = weight_ln2 * inv
     f1 = -f * r1 * inv
     # B f''/f' = -B (2 R'^2 - R R'')/(R R') with R'' ln 2 = -q^2 / B.
     slope = -(2.0 * r1 * r1 + lg * q * q) / (lg * r1)
@@ -63,6 +64,7 @@ def _requirement_newton(
     shape = np.shape(target)
     c_u, c_d, rho, target = (np.ravel(a) for a in (c_u, c_d, rho, target))
     wu = 1.0 / rho
+    wu_ln2 = _LN2 * wu
     lu = np.full(c_u.shape, 10.0)
     ld = lu
     for _ in range(2):
@@ -78,8 +80,8 @@ def _requirement_newton(
     idx = np.arange(bu.size)
     s, t = np.log(bu), np.log(bd)
     for _ in range(max_iter):
-        u, u1, su = _inverse_rate_log_derivatives(bu, c_u, wu)
-        v, v1, sd = _inverse_rate_log_derivatives(bd, c_d, 1.0)
+        u, u1, su = _inverse_rate_log_derivatives(bu, c_u, wu_ln2)
+        v, v1, sd = _inverse_rate_log_derivatives(bd, c_d, _LN2)
         g = u + v
         e1 = np.log(u1 / v1)
         e2 = np.log(g) - log_target
@@ -90,12 +92,23 @@ def _requirement_newton(
         ds = -(a22 * e1 + sd * e2) / det
         dt = -(su * e2 - a21 * e1) / det
         m = np.maximum(np.abs(ds), np.abs(dt))
-        cap = np.minimum(1.0, 2.0 / np.maximum(m, 1e-300))
-        s = s + cap * ds
-        t = t + cap * dt
+        if m.max() <= 2.0:  # no step capped (the cap below is then 1)
+            s = s + ds
+            t = t + dt
+        else:
+            cap = np.minimum(1.0, 2.0 / np.maximum(m, 1e-300))
+            s = s + cap * ds
+            t = t + cap * dt
         bu, bd = np.exp(s), np.exp(t)
-        # Quadratic convergence: a step of 1e-9 leaves an error of order 1e-18.
-        conv = (m <= 1e-9) & np.isfinite(s) & np.isfinite(t)
+        # Quadratic convergence: a step of 1e-7 leaves an error of order 1e-15 (measured:
+        # the next step is at most ~1e-15 there), i.e. rounding. (s + t is finite iff both
+        # are, log-bandwidths being far from overflow.)
+        conv = (m <= 1e-7) & np.isfinite(s + t)
+        if conv.all() and idx.size == converged.size:
+            # All at once (nothing gathered yet): the common case.
+            out_u, out_d = bu, bd
+            converged[:] = True
+            break
         if np.any(conv):
             out_u[idx[conv]], out_d[idx[conv]] = bu[conv], bd[conv]
             converged[idx[conv]] = True
@@ -103,7 +116,7 @@ def _requirement_newton(
             if not np.any(keep):
                 break
             idx, s, t, bu, bd = idx[keep], s[keep], t[keep], bu[keep], bd[keep]
-            c_u, c_d, wu, log_target = c_u[keep], c_d[keep], wu[keep], log_target[keep]
+            c_u, c_d, wu_ln2, log_target = c_u[keep], c_d[keep], wu_ln2[keep], log_target[keep]
     return out_u.reshape(shape), out_d.reshape(shape), converged.reshape(shape)
 
 
@@ -133,8 +146,10 @@ def _requirement(
     possible = (target > limit * (1.0 + 1e-12)) & ~none_needed
     w = np.where(none_needed, 0.0, np.inf)
     bu, bd = w.copy(), w.copy()
-    if np.any(possible):
-        args = [a[possible] for a in (c_u, c_d, rho, target)]
+    every = possible.size > 0 and bool(possible.all())
+    if every or np.any(possible):
+        # (Every instance possible, the common case: no gather and scatter.)
+        args = [a.ravel() if every else a[possible] for a in (c_u, c_d, rho, target)]
         with np.errstate(all="ignore"):
             bu_p, bd_p, ok = _requirement_newton(*args, max_iter=max_iter)
         if not np.all(ok):
@@ -150,8 +165,12 @@ def _requirement(
                 w_r = _bandwidth_nested(*redo)
                 sol = solve_p3(redo[0], redo[1], redo[2], w_r)
                 bu_p[bad], bd_p[bad] = sol.bandwidth_ul_hz, sol.bandwidth_dl_hz
-        bu[possible], bd[possible] = bu_p, bd_p
-        w[possible] = bu_p + bd_p
+        if every:
+            bu, bd = bu_p.reshape(w.shape), bd_p.reshape(w.shape)
+            w = bu + bd
+        else:
+            bu[possible], bd[possible] = bu_p, bd_p
+            w[possible] = bu_p + bd_p
     return _Requirement(w, bu, bd)
 
 

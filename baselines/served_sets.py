@@ -46,7 +46,10 @@ def _split_point(prob: JointProblem, served: np.ndarray, w: np.ndarray, y: np.nd
 def _required_bandwidth(prob: JointProblem, y: np.ndarray | None) -> _Requirement:
     """Bandwidth (and its split) each loop needs to beat its penalty, or to be stable
     without one, at CPU shares ``y`` (shared CPU) or its own CPU."""
-    gam = _gamma(prob, y)[0]
+    if prob.cpu_shared:
+        gam = _gamma(prob, y)[0]
+    else:  # (the same, without _gamma's derivatives)
+        gam = prob.alpha_cycles_per_bit / (prob.rho * prob.cpu_hz)
     d_req = _strictly_above(_penalty_task_bits(prob))
     return _requirement(
         prob.c_ul_hz,
@@ -89,11 +92,16 @@ def _cpu_share(prob: JointProblem, served: np.ndarray) -> np.ndarray | None:
 
 
 def _solve_served(
-    prob: JointProblem, served: np.ndarray, req: _Requirement | None = None
-) -> tuple[np.ndarray, ...]:
+    prob: JointProblem,
+    served: np.ndarray,
+    req: _Requirement | None = None,
+    *,
+    return_eval: bool = False,
+) -> tuple:
     """Convex solve for given served sets from :func:`_start_point` (``req``: requirements
-    at the served set's CPU shares, computed here unless given)."""
-    return _newton(prob, _start_point(prob, served, req), served)
+    at the served set's CPU shares, computed here unless given; ``return_eval``: also the
+    per-loop ``(cost, D)`` at the optimum, see :func:`_newton`)."""
+    return _newton(prob, _start_point(prob, served, req), served, return_eval=return_eval)
 
 
 def _start_point(
@@ -118,14 +126,22 @@ def _start_point(
     shrink = np.where(fit, 1.0, b / np.maximum(total, 1e-300))
     with np.errstate(invalid="ignore", divide="ignore"):
         phi = req.bu / req.w
-        # No requirement (dynamic mode without a cap): the linear-rate split of solve_p3.
-        lu = np.log1p(2.0 * prob.c_ul_hz / spare)
-        ld = np.log1p(2.0 * prob.c_dl_hz / spare)
-        ratio = np.sqrt(ld / (prob.rho * lu))
-    phi = np.where(req.w > 0, phi, np.where(np.isfinite(ratio), ratio / (1.0 + ratio), 0.5))
-    tiny = np.where(finite, 0.0, 1e-300)
-    bu = np.where(finite, req.bu, 0.0) * shrink + phi * spare + tiny
-    bd = np.where(finite, req.bd, 0.0) * shrink + (1.0 - phi) * spare + tiny
+    has_req = req.w > 0
+    if not has_req.all():
+        with np.errstate(invalid="ignore", divide="ignore"):
+            # No requirement (dynamic mode without a cap): the linear-rate split of solve_p3.
+            lu = np.log1p(2.0 * prob.c_ul_hz / spare)
+            ld = np.log1p(2.0 * prob.c_dl_hz / spare)
+            ratio = np.sqrt(ld / (prob.rho * lu))
+        phi = np.where(has_req, phi, np.where(np.isfinite(ratio), ratio / (1.0 + ratio), 0.5))
+    if finite.all():
+        # Every requirement finite (the common case): the same point, fewer passes.
+        bu = req.bu * shrink + phi * spare
+        bd = req.bd * shrink + (1.0 - phi) * spare
+    else:
+        tiny = np.where(finite, 0.0, 1e-300)
+        bu = np.where(finite, req.bu, 0.0) * shrink + phi * spare + tiny
+        bd = np.where(finite, req.bd, 0.0) * shrink + (1.0 - phi) * spare + tiny
     parts = [np.where(served, bu / b, 0.0), np.where(served, bd / b, 0.0)]
     if prob.cpu_shared:
         parts.append(np.where(served, y, 0.0))
@@ -139,8 +155,12 @@ def _cost_and_bits(prob: JointProblem, x: np.ndarray) -> tuple[np.ndarray, np.nd
     return _BandwidthModel(prob).evaluate(x[..., 0], x[..., 1], False)
 
 
-def _objective(prob: JointProblem, x: np.ndarray, served: np.ndarray) -> tuple[np.ndarray, ...]:
-    c, d = _cost_and_bits(prob, x)
+def _objective(
+    prob: JointProblem, x: np.ndarray, served: np.ndarray, cd: tuple | None = None
+) -> tuple[np.ndarray, ...]:
+    """Per-loop capped cost and task bits at x (``cd``: :func:`_cost_and_bits` at x, if
+    known)."""
+    c, d = _cost_and_bits(prob, x) if cd is None else cd
     if np.all(np.isfinite(prob.penalty)):
         cost = np.where(served, np.minimum(c, prob.penalty), prob.penalty)
     else:
@@ -178,7 +198,11 @@ def _enumerate_served(
 
 
 def _drop_bounds(
-    prob: JointProblem, x: np.ndarray, nu: np.ndarray, served: np.ndarray
+    prob: JointProblem,
+    x: np.ndarray,
+    nu: np.ndarray,
+    served: np.ndarray,
+    c: np.ndarray | None = None,
 ) -> np.ndarray:
     """``d`` with: where the root serves every allowed loop (``served``), any solution that
     gives up the set ``Z`` of them costs at least ``best + sum_{j in Z} d_j`` (tangent bound).
@@ -187,9 +211,11 @@ def _drop_bounds(
     at the root optimum ``r*``, whose gradients are ``-nu`` (KKT). Giving up ``Z`` frees
     ``sum_{j in Z} r*_j``, so the others cost at least their root cost minus ``nu^T`` that:
     ``d_j = P_j - c*_j - nu^T r*_j`` (may be negative; ``inf`` for unserved loops). Other
-    cells get their bounds from the dual (:func:`_dual_drop_bounds`).
+    cells get their bounds from the dual (:func:`_dual_drop_bounds`). ``c``: the per-loop
+    cost at x, if known.
     """
-    c, _ = _cost_and_bits(prob, x)
+    if c is None:
+        c, _ = _cost_and_bits(prob, x)
     e = _constraint_matrix(x.shape[-1])
     priced = np.where(served, c, 0.0) + np.einsum("nkp,mp,nm->nk", x, e, np.maximum(nu, 0.0))
     return np.where(served, prob.penalty - priced, np.inf)
@@ -315,12 +341,19 @@ def _branch_and_bound(
 
 
 def _solution(
-    prob: JointProblem, x: np.ndarray, nu: np.ndarray, served: np.ndarray, gap, it: int
+    prob: JointProblem,
+    x: np.ndarray,
+    nu: np.ndarray,
+    served: np.ndarray,
+    gap,
+    it: int,
+    cd: tuple | None = None,
 ) -> JointSolution:
     """The :class:`JointSolution` of normalized ``x``. A cell that serves no loop (a starved
     cell: no loop can beat its penalty with the whole cell) costs its penalties whatever it
     does, so every allocation is optimal there; it gets the equal share of bandwidth (and
-    CPU), each share split by (P3), which is what the env can realize."""
+    CPU), each share split by (P3), which is what the env can realize. ``cd``: the
+    per-loop ``(cost, D)`` at x, if known."""
     n, k = prob.shape
     starved = ~np.any(served, axis=1)
     if np.any(starved):
@@ -330,7 +363,8 @@ def _solution(
         every = np.ones(eq.shape, dtype=bool)
         x[starved] = _split_point(sub, every, eq * sub.bandwidth_hz[:, None], eq)
         nu = np.where(starved[:, None], 0.0, nu)
-    cost, d = _objective(prob, x, served)
+        cd = None
+    cost, d = _objective(prob, x, served, cd)
     obj = cost.sum(axis=1)
     b = prob.bandwidth_hz[:, None]
     if prob.cpu_shared:

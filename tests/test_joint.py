@@ -376,6 +376,28 @@ def test_bandwidth_newton_equals_general_newton() -> None:
         np.testing.assert_allclose(nub, nua, rtol=1e-6)
 
 
+def test_newton_final_evaluation_and_model_start() -> None:
+    """``_newton(return_eval=True)`` returns the cost and task bits at its optimum exactly
+    as a fresh evaluation gives them (the solver reuses them), and the start's two
+    exponential-marginal steps leave few Newton iterations (default-like cells)."""
+    from baselines.joint_newton import _newton
+    from baselines.served_sets import _cost_and_bits, _start_point
+
+    rng = np.random.default_rng(23)
+    for i in range(20):
+        prob = random_problem(rng, 3 + 5 * i)
+        served = solve_joint(prob).served[None]
+        with np.errstate(all="ignore"):
+            x, nu, it, (c, d) = _newton(prob, _start_point(prob, served), served, return_eval=True)
+            c_ref, d_ref = _cost_and_bits(prob, x)
+            x2, nu2, it2 = _newton(prob, _start_point(prob, served), served)
+        np.testing.assert_array_equal(c[served], c_ref[served])
+        np.testing.assert_array_equal(d[served], d_ref[served])
+        np.testing.assert_array_equal(x, x2)
+        np.testing.assert_array_equal(nu, nu2)
+        assert it == it2 <= 6
+
+
 def test_branch_and_bound_equals_enumeration(monkeypatch: pytest.MonkeyPatch) -> None:
     """The dual-bounded search over served sets (used above ENUMERATE_MAX_K loops) finds the
     optimum of exhaustive enumeration, with a proven gap of 0, on instances whose root is

@@ -135,7 +135,9 @@ def test_bandwidth_has_one_home(tmp_path) -> None:
         Scenario.from_name("dense"),
         Scenario.from_name("vehicular"),
         Scenario.from_name("default", bandwidth_hz=3e4, n_loops=6),
-        Scenario.from_name("paper", loops=[{"rho": 0.02}], bandwidth_hz=5e5),
+        Scenario.from_name(
+            "paper", loops=[{"rho": 0.02, "n_state": 10, "log2_det_a": 5.0}], bandwidth_hz=5e5
+        ),
     ):
         assert {lp.bandwidth_hz for lp in s.loops} == {s.bandwidth_hz}
         assert s.effective_loops[0].bandwidth_hz == s.bandwidth_hz
