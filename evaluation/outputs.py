@@ -8,9 +8,9 @@ from typing import Any
 
 import numpy as np
 
-from sc3env.files import staged, swap_into_place
+from sc3env.files import staged
 
-__all__ = ["json_safe", "staged", "swap_into_place"]
+__all__ = ["json_safe", "staged"]
 
 
 def json_safe(value: Any) -> Any:
