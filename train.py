@@ -116,8 +116,9 @@ class Args:
     """experiment name in the run name (empty: ``<algo>_<scenario>_<cost_mode>``)"""
     n_envs: int = 0
     """parallel training envs (0: the hyperparameter file's ``n_envs``)"""
-    vec_env: str = "subproc"
-    """``subproc`` (worker processes, to use several cores) or ``dummy`` (in process)"""
+    vec_env: str = "batched"
+    """``batched`` (the envs stepped as one batch in process: the fastest, the same training
+    as the others), ``subproc`` (one worker process per env) or ``dummy`` (one by one)"""
     torch_threads: int = 1
     """torch CPU threads of the learner"""
     device: str = "cpu"
@@ -230,8 +231,8 @@ def validate(args: Args) -> None:
 
     if args.algo not in ALGOS:
         raise ValueError(f"--algo must be one of {sorted(ALGOS)}, got {args.algo!r}")
-    if args.vec_env not in ("subproc", "dummy"):
-        raise ValueError(f"--vec-env must be subproc or dummy, got {args.vec_env!r}")
+    if args.vec_env not in ("batched", "subproc", "dummy"):
+        raise ValueError(f"--vec-env must be batched, subproc or dummy, got {args.vec_env!r}")
     for flag in ("timesteps", "eval_freq", "checkpoint_freq", "eval_steps", "n_envs"):
         if getattr(args, flag) < 0:
             name = "--" + flag.replace("_", "-")
@@ -641,6 +642,7 @@ def score_schemes_and_build_envs(
         n_envs=setup.n_envs,
         seed=setup.seed,
         subprocess=args.vec_env == "subproc" and setup.n_envs > 1,
+        batched=args.vec_env == "batched",
         normalize=None,
         reward_transform=setup.reward_transform,
         structure=setup.hyper.get("structure"),

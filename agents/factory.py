@@ -21,7 +21,6 @@ from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
-import numpy as np
 import torch
 import yaml
 from stable_baselines3 import A2C, PPO, SAC, TD3
@@ -30,6 +29,8 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.utils import LinearSchedule
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecNormalize
 
+from agents.batched import BatchedVecEnv
+from agents.rewards import REWARD_TRANSFORMS, RewardTransform
 from agents.structured import (
     RequirementVecEnv,
     structure_map,
@@ -54,8 +55,6 @@ ALGOS: dict[str, type[BaseAlgorithm]] = {"ppo": PPO, "sac": SAC, "td3": TD3, "a2
 HYPERPARAMS_PATH = Path(__file__).with_name("hyperparams.yaml")
 # Keys of a hyperparameter entry that configure the run rather than the algorithm.
 RUN_KEYS = ("n_envs", "normalize", "policy", "reward_transform", "structure", "structure_kwargs")
-REWARD_TRANSFORMS = ("none", "log", "sqrt")
-"""Training-reward transforms (:class:`RewardTransform`); evaluation always uses the env's."""
 ACTIVATIONS: dict[str, type[torch.nn.Module]] = {
     "tanh": torch.nn.Tanh,
     "relu": torch.nn.ReLU,
@@ -106,39 +105,6 @@ def apply_overrides(hyper: dict[str, Any], overrides: dict[str, Any]) -> dict[st
     return out
 
 
-class RewardTransform(gym.Wrapper):
-    """Training reward ``-log(epsilon - r)`` (``"log"``) or ``-sqrt(-r)`` (``"sqrt"``), with
-    ``r = -sum_k excess_k / K <= 0`` the env's reward.
-
-    Each is a strictly increasing map of the reward. Where the reward is a deterministic
-    function of the observation and the action (stationary mode with exact, current CSI: the
-    default) and ``gamma = 0`` (a contextual bandit), the optimal policy is unchanged; only
-    the landscape is reshaped: the unstable plateau (costs up to 100x the optimum) and the
-    optimum's neighbourhood get comparable gradient scales. Measured on ``default`` (PPO,
-    1M steps, 50 held-out seeds): ``"log"`` reaches the bar's precision on typical cycles
-    fastest; none of ``"none"``, ``"sqrt"``, ``"log"`` learns the rare deep-fade cycles that
-    dominate the mean gap (all ~8%; ``agents/trained/*/README.md``). Not valid for the dynamic
-    mode (the return, not the per-step reward, counts there). The env's reward is kept in
-    ``info["env_reward"]``; evaluation never sees the transform.
-    """
-
-    def __init__(self, env: gym.Env, kind: str = "log", epsilon: float = 1e-3) -> None:
-        super().__init__(env)
-        if kind not in REWARD_TRANSFORMS:
-            raise ValueError(f"reward_transform must be one of {REWARD_TRANSFORMS}, got {kind!r}")
-        self.kind = kind
-        self.epsilon = float(epsilon)
-
-    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        info["env_reward"] = reward
-        if self.kind == "log":
-            reward = -float(np.log(self.epsilon - float(reward)))
-        elif self.kind == "sqrt":
-            reward = -float(np.sqrt(max(-float(reward), 0.0)))
-        return obs, reward, terminated, truncated, info
-
-
 def _env_factory(
     env_kwargs: dict[str, Any], seed: int, rank: int, reward_transform: str = "none"
 ) -> Callable[[], gym.Env]:
@@ -160,6 +126,7 @@ def make_vec_env(
     n_envs: int,
     seed: int,
     subprocess: bool = False,
+    batched: bool = False,
     normalize: dict[str, Any] | None = None,
     training: bool = True,
     reward_transform: str = "none",
@@ -167,7 +134,9 @@ def make_vec_env(
     structure_kwargs: dict[str, Any] | None = None,
 ) -> VecEnv:
     """``n_envs`` copies of the env (env ``i`` seeded ``seed + i``), optionally in worker
-    processes, optionally wrapped in ``VecNormalize``; ``reward_transform`` see
+    processes (``subprocess``) or stepped as one batch in this process (``batched``:
+    :class:`agents.batched.BatchedVecEnv`, the same numbers as the per-env stack, several
+    times faster per env-step), optionally wrapped in ``VecNormalize``; ``reward_transform`` see
     :class:`RewardTransform`; ``structure`` (``"requirement"``) puts the requirement map of
     :mod:`agents.structured` between the policy and the envs (batched, below the
     normalization)."""
@@ -177,8 +146,12 @@ def make_vec_env(
         raise ValueError(
             f"reward_transform must be one of {REWARD_TRANSFORMS}, got {reward_transform!r}"
         )
+    if subprocess and batched:
+        raise ValueError("make_vec_env: choose subprocess or batched, not both")
     fns = [_env_factory(env_kwargs, seed, i, reward_transform) for i in range(n_envs)]
-    if subprocess:
+    if batched:
+        venv: VecEnv = BatchedVecEnv(env_kwargs, n_envs, seed, reward_transform)
+    elif subprocess:
         # Workers ignore Ctrl-C (forked: they inherit it): the parent stops them through
         # close(), so a SIGINT to the process group gives no worker tracebacks.
         import threading
@@ -186,7 +159,7 @@ def make_vec_env(
         main_thread = threading.current_thread() is threading.main_thread()
         previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main_thread else None
         try:
-            venv: VecEnv = SubprocVecEnv(fns, start_method="fork")
+            venv = SubprocVecEnv(fns, start_method="fork")
         finally:
             if main_thread:
                 signal.signal(signal.SIGINT, previous)
