@@ -525,6 +525,7 @@ def simulate(
     fading_trace: np.ndarray | None = None,
     los_phase_trace: np.ndarray | None = None,
     out: np.ndarray | None = None,
+    work: np.ndarray | None = None,
 ) -> tuple[ChannelState, np.ndarray] | tuple[ChannelState, np.ndarray, TraceParts]:
     """Advance ``C = normals.shape[0]`` cycles; returns the final state and the power gains
     of the ``C`` new cycles, ``(C,) + B + (2, K)`` (axis -2: UL, DL), and with
@@ -538,7 +539,10 @@ def simulate(
     ``normals``/``uniforms`` are ``(C,) + B + (n,)`` (:func:`draw_innovations`, stacked on
     axis 1 for a batch). Cycle ``t`` of the result is the state after ``t + 1`` updates, the
     same as ``t + 1`` calls of :func:`advance` with the same innovations. ``out`` (float,
-    ``(C,) + B + (2, K)``): where to write the gains (returned), instead of a new array.
+    ``(C,) + B + (2, K)``): where to write the gains (returned), instead of a new array;
+    ``work`` (complex, ``(C,) + B + (L, K)``): where to build the fading trace (then the
+    returned parts' ``fading`` is ``work``, valid until the caller reuses it; the state
+    holds a copy of its last row).
     """
     c = normals.shape[0]
     batch = state.fading.shape[:-2]
@@ -568,10 +572,13 @@ def simulate(
         if params.block_cycles == 1:
             # Cycle-major (a batch's draws are env-major): _ar1 steps over contiguous rows.
             # A transposing copy, then the product in place, beats a transposing product.
-            drive = np.empty(w.shape, dtype=complex)
+            if work is not None and work.shape == w.shape and work.dtype == complex:
+                drive = work
+            else:
+                drive = np.empty(w.shape, dtype=complex)
             drive[...] = w
             fading_trace = _ar1(fading, rho, np.multiply(drive, gm, out=drive))
-            fading = fading_trace[-1]
+            fading = fading_trace[-1].copy() if drive is work else fading_trace[-1]
         else:
             # Updates on cycles whose index is a multiple of block_cycles (Gauss-Markov with
             # the block's J0 coefficient), held in between.
@@ -688,6 +695,11 @@ def _gain(
     if params.fading == "none":
         out[...] = large
         return out
+    if params.fading == "rayleigh" and fading.shape == out.shape:
+        # |x|^2 built in out itself: the same operations, no temporary of out's size.
+        np.abs(fading, out=out)
+        np.square(out, out=out)
+        return np.multiply(large, out, out=out)
     return np.multiply(large, _small_scale_power(params, fading, los_phase), out=out)
 
 

@@ -231,6 +231,7 @@ class SimCore:
             [np.empty(shape_k), np.empty(shape_k), self._comp, full(1 / c.rho)]
         )
         self.last_info: dict[str, np.ndarray] | None = None
+        self._buffers: dict[str, np.ndarray] = {}  # _scratch's (internal, refilled)
         self._ch_rngs: list[np.random.Generator] | None = None
         self._csi_rngs: list[np.random.Generator] | None = None
         self._cost_rngs: list[np.random.Generator] | None = None
@@ -369,10 +370,12 @@ class SimCore:
             y = rngs[0].random(m_init + c * nu)
             return (x[:n_init], y[:m_init]), (x[n_init:].reshape(c, nn), y[m_init:].reshape(c, nu))
         # Each env fills its own row (the same numbers as a single env draws), and the
-        # chunk is a cycle-major view of the rows: no stacking copies.
+        # chunk is a cycle-major view of the rows: no stacking copies. The rows are
+        # refilled each chunk (their values are consumed before the next draw): a fresh
+        # array of this size (tens of MB at N = 1024) costs a page fault per 4 kB.
         n_env = len(rngs)
-        normals = np.empty((n_env, n_init + c * nn))
-        uniforms = np.empty((n_env, m_init + c * nu))
+        normals = self._scratch("normals", (n_env, n_init + c * nn))
+        uniforms = self._scratch("uniforms", (n_env, m_init + c * nu))
         for r, xs, ys in zip(rngs, normals, uniforms, strict=True):
             r.standard_normal(out=xs)
             r.random(out=ys)
@@ -382,6 +385,19 @@ class SimCore:
             uniforms[:, m_init:].reshape(n_env, c, nu).transpose(1, 0, 2),
         )
         return init, chunk
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_buffers"] = {}  # scratch only: a copy or a pickle need not carry it
+        return state
+
+    def _scratch(self, name: str, shape: tuple[int, ...], dtype: type = float) -> np.ndarray:
+        """An internal buffer of ``shape``, kept from the last call when it fits (never
+        handed out: its contents are overwritten by the next call)."""
+        buf = self._buffers.get(name)
+        if buf is None or buf.shape != shape or buf.dtype != dtype:
+            buf = self._buffers[name] = np.empty(shape, dtype=dtype)
+        return buf
 
     def _draw_csi(self, rows: int) -> np.ndarray:
         """CSI-error normals of ``rows`` cycles, ``(rows,) + B + (n,)``, from each env's CSI
@@ -446,6 +462,7 @@ class SimCore:
             uniforms[..., :nu],
             parts=True,
             out=gains[1:].reshape((n, *batch, 2, k)),
+            work=self._scratch("fading", (n, *batch, self.params.n_fading_links, k), complex),
             **small,
         )
         gains.setflags(write=False)
