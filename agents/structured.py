@@ -60,7 +60,8 @@ observation's CSI age): ``g = L p``, ``p ~ (s/2) ncx2(2, 2 m/s)``, ``m = a^(2d) 
 cycle: static configuration). The large-scale gain ``L`` is estimated from the observation
 alone (the map stays stateless): the mean observed power over the shown CSI and the
 ``csi_history`` window, over ``1 - e``, with the nominal path gain of the configured
-distances as a prior of weight 2. dB noise is ignored by the law (an approximation).
+distances as a prior of weight ``gain_prior_weight`` (default 2; 0: the window alone). dB
+noise is ignored by the law (an approximation).
 The policy picks each loop's quantile with its otherwise unused ``a_ul`` half:
 ``q_k = q_lo (q_hi/q_lo)^((a_ul,k + 1)/2)`` (``quantile_range = (q_lo, q_hi)``); the floor
 is the loop's requirement at its UL and DL quantile gains (and the loop's UL/DL split is the
@@ -115,7 +116,10 @@ COST_ENUMERATE_MAX_K = 8
 FLOOR_GAINS = ("observed", "quantile")
 """``structure_kwargs.floor_gain``: which gain sizes the floors (module docstring)."""
 _PRIOR_WEIGHT = 2.0
-"""Pseudo-observations of the nominal path gain in the quantile map's estimate of ``L``."""
+"""Pseudo-observations of the nominal path gain in the quantile map's estimate of ``L``
+(the default of ``structure_kwargs.gain_prior_weight``). In a deep shadow the prior pulls
+the estimate towards the nominal gain: 2 pseudo-observations beside 17 observed cycles
+overestimate a 15 dB shadow's ``L`` about fourfold."""
 
 
 @dataclass(frozen=True)
@@ -202,6 +206,7 @@ class RequirementMap:
         served_rule: str = "cost",
         floor_gain: str = "observed",
         quantile_range: Any = (1e-3, 0.5),
+        gain_prior_weight: float = _PRIOR_WEIGHT,
         channel: dict[str, Any] | None = None,
     ) -> None:
         loops = tuple(loops)
@@ -230,6 +235,11 @@ class RequirementMap:
         if not 0.0 < q_lo <= q_hi < 1.0:
             raise ValueError(f"quantile_range must be 0 < lo <= hi < 1, got {quantile_range!r}")
         self.quantile_range = (q_lo, q_hi)
+        if not gain_prior_weight >= 0 or not math.isfinite(gain_prior_weight):
+            raise ValueError(
+                f"gain_prior_weight must be finite and >= 0, got {gain_prior_weight!r}"
+            )
+        self.gain_prior_weight = float(gain_prior_weight)
         self.channel = None
         if floor_gain == "quantile":
             if channel is None:
@@ -329,7 +339,8 @@ class RequirementMap:
             xh = obs[:, col + 2 * k * j : col + 2 * k * (j + 1)].astype(np.float64)
             powers.append(10.0 ** ((GAIN_SPAN_DB * xh + self.center_db) / 10.0))
         total = np.sum(powers, axis=0)
-        large = (total / (1.0 - e) + _PRIOR_WEIGHT * self._nominal) / (len(powers) + _PRIOR_WEIGHT)
+        w0 = self.gain_prior_weight
+        large = (total / (1.0 - e) + w0 * self._nominal) / (len(powers) + w0)
         if ch["age_col"] is not None:
             age = np.rint(obs[:, ch["age_col"]].astype(np.float64) * MAX_CSI_DELAY)[:, None]
         else:
@@ -512,6 +523,7 @@ class RequirementMap:
             "served_rule": self.served_rule,
             "floor_gain": self.floor_gain,
             "quantile_range": list(self.quantile_range),
+            "gain_prior_weight": self.gain_prior_weight,
         }
 
 
@@ -522,6 +534,7 @@ STRUCTURE_DEFAULTS: dict[str, Any] = {
     "served_rule": "cost",
     "floor_gain": "observed",
     "quantile_range": [1e-3, 0.5],
+    "gain_prior_weight": _PRIOR_WEIGHT,
 }
 """Defaults of ``structure_kwargs`` (``train.py`` records them resolved in ``config.json``)."""
 
