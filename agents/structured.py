@@ -63,7 +63,10 @@ alone (the map stays stateless): the mean observed power over the shown CSI and 
 distances as a prior of weight ``gain_prior_weight`` (default 2; 0: the window alone). dB
 noise is ignored by the law (an approximation).
 The policy picks each loop's quantile with its otherwise unused ``a_ul`` half:
-``q_k = q_lo (q_hi/q_lo)^((a_ul,k + 1)/2)`` (``quantile_range = (q_lo, q_hi)``); the floor
+``q_k = q_lo (q_hi/q_lo)^((a_ul,k + 1)/2)`` (``quantile_range = (q_lo, q_hi)``), with
+``quantile_scaling="penalty"`` times ``mean_j P_j / P_k`` (capped at ``q_hi``: a loop with a
+larger penalty hedges at a lower quantile for the same action; the default ``"none"``
+leaves ``q_k`` as it is); the floor
 is the loop's requirement at its UL and DL quantile gains (and the loop's UL/DL split is the
 (P3) optimum at those gains, so the floor is exactly the requirement there). Floors that do
 not fit are served by the ``"fit"`` rule (:meth:`RequirementMap.served_set`; ``served_rule``
@@ -113,6 +116,9 @@ ENUMERATE_MAX_K = 12
 """Up to this many loops the served set of an infeasible cycle is chosen exhaustively."""
 COST_ENUMERATE_MAX_K = 8
 """Up to this many loops ``served_rule="cost"`` compares every set of floors (2^K)."""
+QUANTILE_SCALINGS = ("none", "penalty")
+"""``structure_kwargs.quantile_scaling``: ``"penalty"`` scales each loop's quantile by the
+mean penalty over its own (module docstring)."""
 FLOOR_GAINS = ("observed", "quantile")
 """``structure_kwargs.floor_gain``: which gain sizes the floors (module docstring)."""
 _PRIOR_WEIGHT = 2.0
@@ -207,6 +213,7 @@ class RequirementMap:
         floor_gain: str = "observed",
         quantile_range: Any = (1e-3, 0.5),
         gain_prior_weight: float = _PRIOR_WEIGHT,
+        quantile_scaling: str = "none",
         channel: dict[str, Any] | None = None,
     ) -> None:
         loops = tuple(loops)
@@ -240,6 +247,11 @@ class RequirementMap:
                 f"gain_prior_weight must be finite and >= 0, got {gain_prior_weight!r}"
             )
         self.gain_prior_weight = float(gain_prior_weight)
+        if quantile_scaling not in QUANTILE_SCALINGS:
+            raise ValueError(
+                f"quantile_scaling must be one of {QUANTILE_SCALINGS}, got {quantile_scaling!r}"
+            )
+        self.quantile_scaling = quantile_scaling
         self.channel = None
         if floor_gain == "quantile":
             if channel is None:
@@ -268,6 +280,8 @@ class RequirementMap:
         self.log2_det_a = arr("log2_det_a")
         self.lqr_scale = scale
         self.penalty = self.unstable_penalty * scale
+        pen = np.maximum(self.penalty, 1e-300)
+        self._quantile_scale = float(np.mean(pen)) / pen  # quantile_scaling="penalty"
         # Task bits where the stationary excess equals the penalty unstable_penalty * s (a
         # loop with s = 0 costs nothing once stable: its point is the stability edge).
         self.task_bits_req = penalty_task_bits(
@@ -373,7 +387,12 @@ class RequirementMap:
         """Per-loop quantile levels for the policy's ``a_ul`` half in [-1, 1]."""
         q_lo, q_hi = self.quantile_range
         t = 0.5 * (np.clip(a_q, -1.0, 1.0) + 1.0)
-        return q_lo * (q_hi / q_lo) ** t
+        q = q_lo * (q_hi / q_lo) ** t
+        if self.quantile_scaling == "penalty":
+            # Marginal outage cost P_k q_k / beta_k equal across loops (Rayleigh: a floor's
+            # bandwidth grows by beta_k per e-fold of its quantile): q_k ~ 1 / P_k.
+            q = np.minimum(q * self._quantile_scale, q_hi)
+        return q
 
     def _quantile_plan(self, obs: np.ndarray, gains: np.ndarray) -> Plan:
         law = self.conditional_law(obs, gains)
@@ -524,6 +543,7 @@ class RequirementMap:
             "floor_gain": self.floor_gain,
             "quantile_range": list(self.quantile_range),
             "gain_prior_weight": self.gain_prior_weight,
+            "quantile_scaling": self.quantile_scaling,
         }
 
 
@@ -535,6 +555,7 @@ STRUCTURE_DEFAULTS: dict[str, Any] = {
     "floor_gain": "observed",
     "quantile_range": [1e-3, 0.5],
     "gain_prior_weight": _PRIOR_WEIGHT,
+    "quantile_scaling": "none",
 }
 """Defaults of ``structure_kwargs`` (``train.py`` records them resolved in ``config.json``)."""
 

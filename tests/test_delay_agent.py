@@ -14,6 +14,7 @@ import pytest
 import sc3env  # noqa: F401
 from agents import load_agent
 from agents.structured import RequirementMap
+from sc3env.observation import decode_gains
 
 TRAINED = Path(__file__).parents[1] / "agents" / "trained"
 DELAY1 = TRAINED / "ppo_default_delay1"
@@ -87,3 +88,35 @@ def test_quantile_option_is_opt_in() -> None:
     assert RequirementMap.from_env(env).n_features == 2 * 4 + 1
     with pytest.raises(ValueError, match="ul_residual"):
         RequirementMap.from_env(env, floor_gain="quantile", ul_residual=0.5)
+
+
+def test_gain_prior_weight_and_quantile_scaling() -> None:
+    env = gym.make("sc3env/MultiLoop-v0", scenario="default", csi_delay=1, csi_history=4)
+    obs, _ = env.reset(seed=7)
+    for _ in range(6):
+        obs, *_ = env.step(env.action_space.sample())
+    obs = obs[None]
+    free = RequirementMap.from_env(env, floor_gain="quantile", gain_prior_weight=0.0)
+    prior = RequirementMap.from_env(env, floor_gain="quantile")  # weight 2, the default
+    k, col = free.k, free.channel["history_col"]
+    # Without the prior, L is the mean observed power of the window: the shown CSI and the
+    # 4 history rows, decoded from the observation.
+    rows = [obs[:, : 2 * k]] + [obs[:, col + 2 * k * j : col + 2 * k * (j + 1)] for j in range(4)]
+    powers = [decode_gains(r, free.center_db) for r in rows]
+    l_free = free.plan(obs).law[0]
+    np.testing.assert_allclose(l_free, np.mean(powers, axis=0), rtol=1e-12)
+    # With it, L lies between that mean and the nominal path gain (weights 5 and 2).
+    nominal = np.asarray(free.channel["nominal_gain"])[None]
+    np.testing.assert_allclose(prior.plan(obs).law[0], (5 * l_free + 2 * nominal) / 7, rtol=1e-12)
+    # Penalty scaling: the same action gives a larger-penalty loop a lower quantile.
+    scaled = RequirementMap.from_env(env, floor_gain="quantile", quantile_scaling="penalty")
+    a = np.zeros((1, k))
+    q, q0 = scaled.quantiles(a)[0], free.quantiles(a)[0]
+    pen = scaled.penalty
+    np.testing.assert_allclose(q, np.minimum(q0 * pen.mean() / pen, scaled.quantile_range[1]))
+    assert np.all(np.diff(q[np.argsort(pen)]) <= 0)
+    assert np.all(scaled.quantiles(np.ones((1, k))) <= scaled.quantile_range[1])
+    with pytest.raises(ValueError, match="gain_prior_weight"):
+        RequirementMap.from_env(env, floor_gain="quantile", gain_prior_weight=-1.0)
+    with pytest.raises(ValueError, match="quantile_scaling"):
+        RequirementMap.from_env(env, floor_gain="quantile", quantile_scaling="loud")
