@@ -36,7 +36,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from agents.rewards import REWARD_TRANSFORMS, RewardTransform, transform_reward
 from sc3env.vector import MultiLoopVectorEnv
 
-__all__ = ["BatchedVecEnv"]
+__all__ = ["BatchedVecEnv", "vec_indices"]
 
 
 class BatchedVecEnv(VecEnv):
@@ -152,8 +152,13 @@ class BatchedVecEnv(VecEnv):
         return [None] * self.num_envs
 
     def _indices(self, indices: Any) -> list[int]:
-        if indices is None:
-            return list(range(self.num_envs))
-        if isinstance(indices, int):
-            return [indices]
-        return list(indices)
+        return vec_indices(indices, self.num_envs)
+
+
+def vec_indices(indices: Any, num_envs: int) -> list[int]:
+    """SB3's ``VecEnvIndices`` (``None``: all, an int, or an iterable) as a list."""
+    if indices is None:
+        return list(range(num_envs))
+    if isinstance(indices, int):
+        return [indices]
+    return list(indices)

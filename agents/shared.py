@@ -66,6 +66,7 @@ from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv
 
 import sc3env  # noqa: F401  (registers the env id)
+from agents.batched import vec_indices
 from agents.structured import Plan, RequirementMap, static_map_kwargs
 from baselines.p3 import solve_p3
 from sc3env import ENV_ID
@@ -400,11 +401,7 @@ class SharedLoopVecEnv(VecEnv):
         return [False] * len(self._indices(indices))
 
     def _indices(self, indices: Any) -> list[int]:
-        if indices is None:
-            return list(range(self.num_envs))
-        if isinstance(indices, int):
-            return [indices]
-        return list(indices)
+        return vec_indices(indices, self.num_envs)
 
     def seed(self, seed: int | None = None) -> list[None]:
         return [None] * self.num_envs
