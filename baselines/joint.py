@@ -49,19 +49,24 @@ convex above it; the served set is chosen exactly, with a certificate:
 
 1. Root: serve every loop that can beat its penalty (``allowed``) if they fit together,
    else the most that fit. Its convex optimum and price ``nu`` give the tangent bound, which
-   proves the root optimal at once in the common, uncongested case.
+   proves the root optimal at once in the common, uncongested case. (When no cell fits
+   with per-loop CPU the root is skipped: it would be neither the answer nor a start.)
 2. Otherwise the Lagrangian dual of the coupling constraint(s),
    ``d(lam) = sum_k min(P_k, psi_k(lam)) - lam B`` with ``psi_k(lam) = min_{x >= r_k}
    c_k(x) + lam x``, is a lower bound on the optimum at ANY price. It is concave in ``lam``,
-   smooth between the per-loop thresholds ``t_k`` (``psi_k(t_k) = P_k``) and kinked at them;
-   it is maximized exactly by a binary search over the sorted thresholds and a Newton step
-   within the piece (:func:`_maximize_dual`; with a shared CPU, the two prices in turn).
+   smooth between the per-loop thresholds ``t_k`` (``psi_k(t_k) = P_k``) and kinked at them.
+   Along the bandwidth price it is maximized by a bracketed search on exact evaluations:
+   each refits every loop's use and threshold at the current price and steps to the
+   maximizer of the modelled dual, a smooth zero or a kink (three evaluations, typically;
+   :func:`baselines.joint_dual._maximize_dual_price`); with a shared CPU the CPU price
+   follows, by the same search (coordinate ascent, :func:`_maximize_dual`).
    The per-loop minima are one- or two-dimensional Newton solves, vectorized over loops.
 3. From the dual at its best price, any served set ``S`` costs at least ``d(lam) +
    sum_{k in S xor S(lam)} |psi_k(lam) - P_k|``. Sets are explored in increasing order of
-   that bound (best first), each solved exactly as a convex problem, until the next bound
-   reaches the incumbent: optimality is then proven. The dual's own served set ``S(lam)``
-   comes first; only loops whose choice is nearly indifferent at the price are ever flipped.
+   that bound (best first), each solved exactly as a convex problem (started from the
+   dual's per-loop minimizers), until the next bound reaches the incumbent: optimality is
+   then proven. The dual's own served set ``S(lam)`` comes first; only loops whose choice
+   is nearly indifferent at the price are ever flipped.
    Cells of at most ``ENUMERATE_MAX_K`` loops are settled by enumerating every set instead.
 
 ``optimality_gap`` is the proven distance of ``objective`` to the true optimum: 0 (to
@@ -149,21 +154,36 @@ def _solve_joint(prob: JointProblem) -> JointSolution:
     if prob.cpu_shared:
         req = _required_bandwidth(prob, _cpu_share(prob, served))
     fits = np.where(served, req.w, 0.0).sum(axis=1) < b * (1.0 - 1e-9)
-    if not np.all(fits):
+    capped = bool(np.all(np.isfinite(prob.penalty)))
+    # Every cell congested (per-loop CPU): the root is skipped, see below.
+    skip_root = capped and not prob.cpu_shared and not fits.any()
+    if not np.all(fits) and not skip_root:
         # Not all fit: serve the most that do (ascending requirement).
         greedy = _greedy_served(req.w, b, allowed)
         served = np.where(fits[:, None], served, greedy)
         if prob.cpu_shared:
             # Fewer served loops get more CPU each: requirements only drop, all still fit.
             req = _required_bandwidth(prob, _cpu_share(prob, served))
-    x, nu, it, cd = _solve_served(prob, served, req, return_eval=True)
-    cost, _ = _objective(prob, x, served, cd)
+    if skip_root:
+        # Every cell congested: the served set is the search's (below), whose first sets
+        # (the dual's) are far better than the greedy root, whose price is far from the
+        # dual's (measured: 7-100x) and so no start for it either. The root is skipped;
+        # with a shared CPU it stays (its CPU price starts the dual's).
+        served = np.zeros_like(allowed)
+        x, nu, it, cd = np.zeros((n, k, 2)), np.zeros((n, 1)), 0, None
+        cost = np.full(prob.shape, np.inf)  # no incumbent yet
+    else:
+        x, nu, it, cd = _solve_served(prob, served, req, return_eval=True)
+        cost, _ = _objective(prob, x, served, cd)
     gap = np.zeros(n)
-    if np.all(np.isfinite(prob.penalty)):
+    if capped:
         best = cost.sum(axis=1)
         # The tangent bound holds where the root serves every allowed loop.
         tangent = (served == allowed).all(axis=1)
-        d_drop = _drop_bounds(prob, x, nu, served, cd[0])
+        if served.any():
+            d_drop = _drop_bounds(prob, x, nu, served, None if cd is None else cd[0])
+        else:  # (no root: nothing to drop)
+            d_drop = np.full(prob.shape, np.inf)
         # Proven when no set of given-up loops has a bound below the root's cost: the
         # lowest bound is best + (sum of the negative d_j), or best + min d if none is.
         finite = np.isfinite(d_drop)
@@ -187,8 +207,13 @@ def _solve_joint(prob: JointProblem) -> JointSolution:
             # the dual at its maximizing price (the tangent bounds above are the dual at the
             # root's price, far weaker when the served set is in question; kept where better).
             sub = _repeat_cells(prob, open_cells)
-            base_o, d_o = _dual_drop_bounds(
-                sub, allowed[open_cells], req_alone[open_cells], nu[open_cells]
+            base_o, d_o, x_dual = _dual_drop_bounds(
+                sub,
+                allowed[open_cells],
+                req_alone[open_cells],
+                nu[open_cells],
+                return_x=True,
+                warm=(tangent[open_cells], x[open_cells]),
             )
             root_dual = base_o + np.where(np.isfinite(d_o), np.minimum(d_o, 0.0), 0.0).sum(1)
             keep = tangent[open_cells] & (best[open_cells] + neg[open_cells] > root_dual)
@@ -205,9 +230,24 @@ def _solve_joint(prob: JointProblem) -> JointSolution:
                 best[open_cells].copy(),
                 0,
                 None if prob.cpu_shared else req[open_cells],
+                x_dual,
             )
             x[open_cells], nu[open_cells], served[open_cells] = xs, nus, ss
             gap[open_cells] = gs
             it += it_bb
             cd = None
+            if skip_root:
+                # A loop that is allowed beats its penalty alone, so an optimum serves some
+                # loop. Safety net (not met in the tests): a search that found no set to
+                # serve takes the greedy root, its gap to the dual's bound reported.
+                lost = open_cells[~ss.any(axis=1) & allowed[open_cells].any(axis=1)]
+                if lost.size:
+                    sub = _repeat_cells(prob, lost)
+                    greedy = _greedy_served(req.w[lost], b[lost], allowed[lost])
+                    x[lost], nu[lost], it_g = _solve_served(sub, greedy, req[lost])
+                    served[lost] = greedy
+                    value = _objective(sub, x[lost], greedy)[0].sum(axis=1)
+                    lower = root_dual[np.searchsorted(open_cells, lost)]
+                    gap[lost] = np.where(np.isfinite(lower), value - lower, np.inf)
+                    it += it_g
     return _solution(prob, x, nu, served, gap, it, cd)

@@ -1,5 +1,5 @@
-"""The Lagrangian dual of the served-set choice (congested cells): per-loop price responses,
-their penalty thresholds, and the exact maximization of the dual over the price(s)."""
+"""The Lagrangian dual of the served-set choice (congested cells): per-loop price responses
+and the maximization of the dual over the price(s), by a search on exact evaluations."""
 
 from __future__ import annotations
 
@@ -7,7 +7,14 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from baselines.joint_newton import _ARMIJO, _BandwidthModel, _constraint_matrix, _evaluate
+from baselines.joint_newton import (
+    _ARMIJO,
+    _LN2,
+    _BandwidthModel,
+    _constraint_matrix,
+    _cost_of_d,
+    _evaluate,
+)
 from baselines.joint_problem import JointProblem, _repeat_cells
 
 
@@ -50,57 +57,43 @@ def _price_response(
     x0: np.ndarray,
     mask: np.ndarray,
     max_iter: int = 100,
+    tol: float = 1e-15,
+    info: dict | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per-loop ``argmin_x c_k(x) + lam_k . E x`` by damped Newton from ``x0`` (inside the
     domain), loops independent; ``lam`` (N, K, m). Returns ``(x, value, slope)`` with
     ``slope = -E H^-1 E^T``; ``value`` is a lower estimate (less the Newton decrement) of the
-    minimum, ``inf`` off ``mask``."""
+    minimum, ``inf`` off ``mask``. A loop stops at a decrement ``<= tol |f|`` (``info``, if
+    given, receives those that did as ``info["done"]``)."""
+    if not prob.cpu_shared:
+        return _price_response_bandwidth(prob, lam[..., 0], x0, mask, max_iter, tol, info)
+    # Shared CPU (p = 3): the blocks by batched linear algebra.
     p = x0.shape[-1]
     e = _constraint_matrix(p)
     lin = lam @ e  # (N, K, p): the price of each coordinate
-    model = None if prob.cpu_shared else _BandwidthModel(prob)
     x = np.where(mask[..., None], x0, 0.5)
     done = ~mask
     dec = np.zeros(mask.shape)
 
     def newton_step(x_):
-        if model is None:
-            c_, _, grad, hess = _evaluate(prob, x_)
-            eye = np.eye(p)
-            ridge = 1e-12 * np.trace(hess, axis1=-2, axis2=-1) + 1e-300
-            hess = hess + ridge[..., None, None] * eye
-            good = np.isfinite(hess).all(axis=(-2, -1)) & np.isfinite(c_)
-            hinv = np.linalg.inv(np.where(good[..., None, None], hess, eye))
-            gl = grad + lin
-            step = -np.einsum("nkpq,nkq->nkp", hinv, gl)
-            slope = -np.einsum("ip,nkpq,jq->nkij", e, hinv, e)
-            return c_, step, -np.einsum("nkp,nkp->nk", gl, step), slope, good
-        c_, _, g1, g2, h11, h12, h22 = model.evaluate(x_[..., 0], x_[..., 1], True)
-        ridge = 1e-12 * (h11 + h22) + 1e-300
-        h11, h22 = h11 + ridge, h22 + ridge
-        # Inverse through H / tr(H): an underflowed cost has a Hessian of ~1e-300.
-        inv_tr = 1.0 / (h11 + h22)
-        a11, a12, a22 = h11 * inv_tr, h12 * inv_tr, h22 * inv_tr
-        inv_det = inv_tr / (a11 * a22 - a12 * a12)
-        p1, p2 = g1 + lin[..., 0], g2 + lin[..., 1]
-        s1 = (a12 * p2 - a22 * p1) * inv_det
-        s2 = (a12 * p1 - a11 * p2) * inv_det
-        slope = (-(a11 + a22 - 2.0 * a12) * inv_det)[..., None, None]
-        good = np.isfinite(s1 + s2 + slope[..., 0, 0]) & np.isfinite(c_)
-        step = np.stack([np.where(good, s1, 0.0), np.where(good, s2, 0.0)], axis=-1)
-        return c_, step, -(p1 * step[..., 0] + p2 * step[..., 1]), slope, good
+        c_, _, grad, hess = _evaluate(prob, x_)
+        eye = np.eye(p)
+        ridge = 1e-12 * np.trace(hess, axis1=-2, axis2=-1) + 1e-300
+        hess = hess + ridge[..., None, None] * eye
+        good = np.isfinite(hess).all(axis=(-2, -1)) & np.isfinite(c_)
+        hinv = np.linalg.inv(np.where(good[..., None, None], hess, eye))
+        gl = grad + lin
+        step = -np.einsum("nkpq,nkq->nkp", hinv, gl)
+        slope = -np.einsum("ip,nkpq,jq->nkij", e, hinv, e)
+        return c_, step, -np.einsum("nkp,nkp->nk", gl, step), slope, good
 
     def value(x_: np.ndarray) -> np.ndarray:
-        if model is None:
-            c_ = _evaluate(prob, x_, derivatives=False)[0]
-        else:
-            c_ = model.evaluate(x_[..., 0], x_[..., 1], False)[0]
-        return c_ + np.einsum("nkp,nkp->nk", x_, lin)
+        return _evaluate(prob, x_, derivatives=False)[0] + np.einsum("nkp,nkp->nk", x_, lin)
 
     for _ in range(max_iter):
         c, step, dec, slope, good = newton_step(x)
         f0 = c + np.einsum("nkp,nkp->nk", x, lin)
-        done |= (dec <= 1e-15 * np.abs(f0) + 1e-300) | ~good
+        done |= (dec <= tol * np.abs(f0) + 1e-300) | ~good
         if np.all(done):
             break
         t = np.where(done, 0.0, 1.0)
@@ -119,7 +112,76 @@ def _price_response(
         done |= t == 0
         x = x + t[..., None] * step
     val = value(x) - np.maximum(dec, 0.0)
+    if info is not None:
+        info["done"] = done
     return x, np.where(mask, val, np.inf), np.where(mask[..., None, None], slope, 0.0)
+
+
+def _price_response_bandwidth(
+    prob: JointProblem,
+    lam: np.ndarray,
+    x0: np.ndarray,
+    mask: np.ndarray,
+    max_iter: int,
+    tol: float,
+    info: dict | None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_price_response` for per-loop CPU (``lam`` (N, K), the bandwidth price): the
+    same damped Newton on the closed-form 2x2 blocks (:class:`_BandwidthModel`), with the
+    coordinates kept apart and the trial point evaluated with derivatives, which are the
+    next iteration's when it is accepted (nearly always)."""
+    model = _BandwidthModel.of(prob)
+    xu = np.where(mask, x0[..., 0], 0.5)
+    xd = np.where(mask, x0[..., 1], 0.5)
+    done = ~mask
+    dec = np.zeros(mask.shape)
+    ev = model.evaluate(xu, xd, True)
+    for _ in range(max_iter):
+        c, _, g1, g2, h11, h12, h22 = ev
+        ridge = 1e-12 * (h11 + h22) + 1e-300
+        h11, h22 = h11 + ridge, h22 + ridge
+        # Inverse through H / tr(H): an underflowed cost has a Hessian of ~1e-300.
+        inv_tr = 1.0 / (h11 + h22)
+        a11, a12, a22 = h11 * inv_tr, h12 * inv_tr, h22 * inv_tr
+        inv_det = inv_tr / (a11 * a22 - a12 * a12)
+        p1, p2 = g1 + lam, g2 + lam
+        s1 = (a12 * p2 - a22 * p1) * inv_det
+        s2 = (a12 * p1 - a11 * p2) * inv_det
+        slope = -(a11 + a22 - 2.0 * a12) * inv_det
+        good = np.isfinite(s1 + s2 + slope) & np.isfinite(c)
+        if not good.all():
+            s1, s2 = np.where(good, s1, 0.0), np.where(good, s2, 0.0)
+        dec = -(p1 * s1 + p2 * s2)
+        f0 = c + lam * (xu + xd)
+        abs_f0 = np.abs(f0)
+        done |= (dec <= tol * abs_f0 + 1e-300) | ~good
+        if done.all():
+            break
+        t = np.where(done, 0.0, 1.0)
+        near = dec <= 1e-10 * abs_f0
+        for _ in range(60):
+            xu_t, xd_t = xu + t * s1, xd + t * s2
+            ev = model.evaluate(xu_t, xd_t, True)
+            ft = ev[0] + lam * (xu_t + xd_t)
+            dom = (xu_t > 0) & (xd_t > 0) & np.isfinite(ft)
+            # Near the minimum f changes at rounding level: accept what does not rise.
+            ok = dom & ((ft <= f0 - _ARMIJO * t * dec) | (near & (ft <= f0 + 1e-13 * abs_f0)))
+            ok |= t == 0
+            if ok.all():
+                break
+            t = np.where(ok, t, 0.5 * t)
+        if ok.all():
+            xu, xd = xu_t, xd_t  # ev is at this point
+        else:
+            t = np.where(ok, t, 0.0)
+            xu, xd = xu + t * s1, xd + t * s2
+            ev = model.evaluate(xu, xd, True)
+        done |= t == 0
+    val = ev[0] + lam * (xu + xd) - np.maximum(dec, 0.0)
+    if info is not None:
+        info["done"] = done
+    slope = np.where(mask, slope, 0.0)[..., None, None]
+    return np.stack([xu, xd], axis=-1), np.where(mask, val, np.inf), slope
 
 
 def _dual_at(
@@ -132,9 +194,23 @@ def _dual_at(
 ) -> _Dual:
     """The dual bound at prices ``lam`` (N, m). ``req_x``: each allowed loop's requirement
     point (normalized); ``x0``: starts of the per-loop Newton (inside the domain)."""
-    e = _constraint_matrix(x0.shape[-1])
     lam_k = np.broadcast_to(lam[:, None, :], (*prob.shape, lam.shape[1]))
     x, psi, slope = _price_response(prob, lam_k, x0, allowed, max_iter)
+    return _served_branch(prob, lam, allowed, req_x, x, psi, slope)
+
+
+def _served_branch(
+    prob: JointProblem,
+    lam: np.ndarray,
+    allowed: np.ndarray,
+    req_x: np.ndarray,
+    x: np.ndarray,
+    psi: np.ndarray,
+    slope: np.ndarray,
+) -> _Dual:
+    """:func:`_dual_at` from the per-loop free minima ``(x, psi, slope)`` at ``lam``."""
+    e = _constraint_matrix(x.shape[-1])
+    lam_k = np.broadcast_to(lam[:, None, :], (*prob.shape, lam.shape[1]))
     use = np.einsum("mp,nkp->nkm", e, x)
     if not prob.cpu_shared:
         # Served branch with x >= r: a free minimizer below the requirement means the
@@ -151,232 +227,234 @@ def _dual_at(
     return _Dual(lam, psi, use, value, x, slope)
 
 
-def _thresholds(
+def _maximize_dual(
     prob: JointProblem,
     allowed: np.ndarray,
+    req_x: np.ndarray,
     lam0: np.ndarray,
-    j: int,
-    x0: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Per-loop price ``t_k`` of resource ``j`` (the other prices fixed at ``lam0``) at
-    which ``psi_k = P_k``: served in the dual iff ``lam_j < t_k``, with the per-loop
-    minimizer there.
-
-    One Newton method per loop on ``(x_k, lam_kj)`` for the system ``grad c_k(x) + E^T lam
-    = 0`` (``x`` minimizes the Lagrangian) and ``c_k(x) + lam . E x = P_k`` (at the
-    threshold): the Jacobian is ``H`` bordered by ``E_j`` and the residual ``q = grad c_k
-    + E^T lam``, solved through ``H^-1`` (closed form for the 2x2 blocks). Steps that leave
-    the domain are halved; ``lam`` stays positive. The thresholds only order the loops and
-    place the search (the bound is evaluated exactly at the end), so a loop left
-    unconverged costs no validity."""
-    p = x0.shape[-1]
-    e = _constraint_matrix(p)
-    lam = np.broadcast_to(lam0[:, None, :], (*prob.shape, lam0.shape[1])).copy()
-    model = None if prob.cpu_shared else _BandwidthModel(prob)
-    x = np.where(allowed[..., None], x0, 0.5)
-    if j > 0:
-        # Along the CPU price (shared CPU) the thresholds stay at the start price: resolved,
-        # they place the coordinate search where the served-set search is weaker (measured
-        # on `dense` shared at 200 kHz: a cycle left 18% uncertified); the search along the
-        # CPU price is then the Newton of the piece alone.
-        return np.where(allowed, lam[..., j], 0.0), x
-
-    def evaluate(x_: np.ndarray):
-        if model is None:
-            return _evaluate(prob, x_)
-        c_, d_, g1, g2, h11, h12, h22 = model.evaluate(x_[..., 0], x_[..., 1], True)
-        return c_, d_, (g1, g2), (h11, h12, h22)
-
-    def newton_step(ev, lam_: np.ndarray):
-        """``(dx, dlam_j, E_j H^-1 E_j^T)`` of the bordered system at evaluation ``ev``."""
-        c_, _, grad, hess = ev
-        use = np.einsum("mp,nkp->nkm", e, x)
-        f3 = c_ + np.einsum("nkm,nkm->nk", lam_, use) - prob.penalty
-        if model is not None:
-            # 2x2 blocks (E = [1 1]): H^-1 through H / tr(H), as in the Newton direction.
-            h11, h12, h22 = hess
-            ridge = 1e-12 * (h11 + h22) + 1e-300
-            h11, h22 = h11 + ridge, h22 + ridge
-            inv_tr = 1.0 / (h11 + h22)
-            a11, a12, a22 = h11 * inv_tr, h12 * inv_tr, h22 * inv_tr
-            inv_det = inv_tr / (a11 * a22 - a12 * a12)
-            q1, q2 = grad[0] + lam_[..., 0], grad[1] + lam_[..., 0]
-            s1, s2 = (a22 * q1 - a12 * q2) * inv_det, (a11 * q2 - a12 * q1) * inv_det
-            b1, b2 = (a22 - a12) * inv_det, (a11 - a12) * inv_det  # H^-1 E_j
-            dl = (q1 * s1 + q2 * s2 - f3) / (use[..., 0] - q1 * b1 - q2 * b2)
-            return np.stack([-s1 - dl * b1, -s2 - dl * b2], axis=-1), dl, b1 + b2
-        eye = np.eye(p)
-        ridge = 1e-12 * np.trace(hess, axis1=-2, axis2=-1) + 1e-300
-        hess = hess + ridge[..., None, None] * eye
-        good = np.isfinite(hess).all(axis=(-2, -1))
-        hinv = np.linalg.inv(np.where(good[..., None, None], hess, eye))
-        q = grad + lam_ @ e
-        s_ = np.einsum("nkpq,nkq->nkp", hinv, q)
-        b_ = hinv @ e[j]
-        dl = (np.einsum("nkp,nkp->nk", q, s_) - f3) / (
-            use[..., j] - np.einsum("nkp,nkp->nk", q, b_)
-        )
-        return -s_ - dl[..., None] * b_, dl, b_ @ e[j]
-
-    # Start: the tangent from (0, P_k) to an exponential fit c0 exp(-beta (w - w0)) of the
-    # loop's cost along resource j at x0 (slope -g_j, curvature 1 / (E_j H^-1 E_j^T)):
-    # z = beta w solves z - log(1 + z) = beta w0 + log(c0 / P), the tangent's slope is
-    # P beta / (1 + z). From the root's price instead, Newton creeps up by doublings.
-    ev = evaluate(x)
-    _, _, hj = newton_step(ev, lam)
-    ej = e[j]
-    slope = -(ev[2] @ ej if model is None else ev[2][0]) / (ej @ ej)
-    w0 = x @ ej
-    beta = 1.0 / (hj * slope)
-    rhs = beta * w0 + np.log(ev[0] / prob.penalty)
-    z = rhs + np.log1p(rhs) + 1.0  # right of the root: Newton descends monotonically
-    for _ in range(20):
-        z = z - (z - np.log1p(z) - rhs) * (1.0 + z) / z
-    good = allowed & (slope > 0) & (rhs > 0) & np.isfinite(z) & (beta > 0)
-    lam[..., j] = np.where(good, prob.penalty * beta / (1.0 + z), lam[..., j])
-    scale = np.where(good, z / (beta * w0), 1.0)
-    x = x + ((scale - 1.0)[..., None] * ej) * x
-    ev = evaluate(x)
-    conv = ~allowed
-    for _ in range(40):
-        dx, dl, _ = newton_step(ev, lam)
-        cur = lam[..., j]
-        ok_step = np.isfinite(dl) & np.isfinite(dx).all(axis=-1) & ~conv
-        dl = np.where(ok_step, dl, 0.0)
-        dx = np.where(ok_step[..., None], dx, 0.0)
-        conv |= ~ok_step | (np.abs(dl) <= 1e-7 * cur)
-        # Halve a step that leaves the domain or changes the price by more than a factor 4.
-        t = np.where(conv, 0.0, 1.0)
-        for _ in range(30):
-            xt = x + t[..., None] * dx
-            ev_t = evaluate(xt)
-            new = cur + t * dl
-            within = (new >= 0.25 * cur) & (new <= 4.0 * cur)
-            ok = (np.all(xt > 0, axis=-1) & np.isfinite(ev_t[0]) & within) | (t == 0)
-            if ok.all():
-                break
-            t = np.where(ok, t, 0.5 * t)
-        if not ok.all():
-            t = np.where(ok, t, 0.0)
-            xt = x + t[..., None] * dx
-            ev_t = evaluate(xt)
-            new = cur + t * dl
-        conv |= t == 0
-        # Where t = 0, xt is x: the evaluation at xt is the next iteration's.
-        x, ev = xt, ev_t
-        lam[..., j] = new
-        if conv.all():
-            break
-    return np.where(allowed, lam[..., j], 0.0), x
-
-
-PROBE_ALL_MAX_K = 32
-"""Up to this many loops the dual search probes every threshold in one batched solve."""
-
-
-def _maximize_dual(
-    prob: JointProblem, allowed: np.ndarray, req_x: np.ndarray, lam0: np.ndarray
+    warm: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> _Dual:
     """Maximize the concave dual; every evaluation is a valid bound, the best is kept.
 
     Along one price (the others fixed), ``d`` is smooth between the loops' thresholds
     ``t_k`` and has a kink at each; its supergradient ``sum_{t_k > lam} use_k - 1`` decreases
-    in ``lam``. A binary search over the sorted thresholds finds the piece where it changes
-    sign, then Newton (fixed served set) finds the smooth maximum if it lies inside that
-    piece; else the maximum is the kink. With a shared CPU the two prices are searched in
-    turn, once each from the root's prices: coordinate ascent, which may stop short of the
-    joint maximum (the search then explores more sets), but any prices give a bound."""
+    in ``lam``. Each price is searched by :func:`_maximize_dual_price`; with a shared
+    CPU the two in turn, once each (the CPU price from the root's): coordinate ascent,
+    which may stop short of the joint maximum (the search then explores more sets), but
+    any prices give a bound. (The CPU price was searched along the piece of a fixed
+    served set before: measured 2.5x slower over 180 problems, and one cell at K = 256
+    left uncertified that this proves.) ``warm``:
+    ``(cells, x)``, cells whose root served every allowed loop, with its optimum ``x``:
+    there ``lam0`` is the dual's price already if every loop is served at it."""
     lam = np.maximum(lam0, 1e-300)
     x0 = np.where(allowed[..., None], req_x, 0.5)
     m = lam.shape[1]
     best = None
     for _round in range(1):
         for j in range(m):
-            cur = _maximize_dual_along(prob, allowed, req_x, lam, j, x0)
+            cur = _maximize_dual_price(prob, allowed, req_x, lam, x0, warm, j)
             best = cur if best is None else cur.where(cur.value > best.value, best)
             lam, x0 = best.lam, np.where(allowed[..., None], best.x, x0)
     return best
 
 
-def _maximize_dual_along(
+# --------------------------------------------------------------------------------------
+# Along a price: a bracketed search on exact evaluations, from a model guess.
+# --------------------------------------------------------------------------------------
+SEARCH_MAX_EVALS = 40
+"""At most this many dual evaluations per cell in :func:`_maximize_dual_price`."""
+
+
+def _exponential_model(prob: JointProblem, allowed: np.ndarray, x0: np.ndarray):
+    """Per-loop model of the served branch along total bandwidth ``w`` (split and CPU kept):
+    the cost ``c0 exp(-beta (w - w0))`` for ``w >= w0``, fitted at the requirement point
+    ``x0`` (value, slope ``-m0`` and curvature ``beta m0`` along ``x0``'s own direction).
+    Then the price response is ``w(lam) = w0 + log(m0 / lam) / beta`` and the threshold
+    (``psi(t) = P``) is ``t = P beta / z`` with ``z - log z = 1 + beta w0 + log(c0 / P)``
+    (``z = 1 + beta w(t)``). Returns ``(t, a, ib, ok)`` with
+    ``w(lam) = a - ib log lam``; ``ok``: loops whose fit is usable; and ``(d0, slope_d)``,
+    the task bits at ``x0`` and their slope in ``w`` (for :func:`_start_at_price`)."""
+    w0 = x0[..., 0] + x0[..., 1]
+    dirn = x0 / np.where(w0 > 0, w0, 1.0)[..., None]  # dw = 1 along dirn (CPU kept)
+    if prob.cpu_shared:
+        dirn[..., 2] = 0.0
+        c0, d0, grad, hess = _evaluate(prob, x0)
+        m0 = -np.einsum("nkp,nkp->nk", grad, dirn)
+        curv = np.einsum("nkp,nkpq,nkq->nk", dirn, hess, dirn)
+    else:  # (the same from the closed-form 2x2 blocks)
+        c0, d0, g1, g2, h11, h12, h22 = _BandwidthModel.of(prob).evaluate(
+            x0[..., 0], x0[..., 1], True
+        )
+        phi, psi = dirn[..., 0], dirn[..., 1]
+        m0 = -(g1 * phi + g2 * psi)
+        curv = (h11 * phi + 2.0 * h12 * psi) * phi + h22 * psi * psi
+    slope_d = -m0 / _cost_of_d(prob, d0)[1]  # dD/dw = (dc/dw) / (dc/dD)
+    beta = curv / m0
+    rhs = 1.0 + beta * w0 + np.log(c0 / prob.penalty)
+    ok = allowed & (w0 > 0) & (m0 > 0) & (beta > 0) & np.isfinite(beta * rhs) & (rhs > 1.0)
+    rhs = np.where(ok, rhs, 2.0)
+    z = 2.0 * rhs + 1.0  # right of the root of the convex z - log z - rhs: monotone descent
+    for _ in range(30):
+        z = z - (z - np.log(z) - rhs) * z / (z - 1.0)
+    ib = np.where(ok, 1.0 / beta, 0.0)
+    t = np.where(ok, prob.penalty * beta / z, 0.0)
+    a = np.where(ok, w0 + np.log(np.where(ok, m0, 1.0)) * ib, 0.0)
+    return t, a, ib, ok & (t > 0) & np.isfinite(t), (d0, slope_d)
+
+
+def _start_at_price(
+    prob: JointProblem, x0: np.ndarray, lam: float, d0: np.ndarray, slope_d: np.ndarray
+) -> np.ndarray:
+    """Starts for the per-loop minima at price ``lam`` from the requirement points ``x0``:
+    the task bits taken linear in ``w`` (``D = d0 + slope_d (w - w0)``, split and CPU
+    kept) and the cost in ``D`` exact, the minimizer ``-c'(D) slope_d = lam`` is closed
+    form: stationary ``s beta r (1 + r) = mu`` with ``r = 1 / (2^(2 (D - a)/n) - 1)``,
+    dynamic ``beta c = mu`` (``mu = lam / slope_d``, ``beta = 2 ln 2 / n``). Near the
+    requirement the cost is a barrier in the margin, which the exponential model of
+    :func:`_exponential_model` misses by ~10% in ``w`` (Newton then creeps there)."""
+    beta = 2.0 * _LN2 / prob.n_state
+    mu = lam / slope_d
+    if prob.cost_mode == "dynamic":
+        d = (prob.dynamic_log_coef - np.log(mu / beta)) / beta
+    else:
+        q = mu / (prob.lqr_scale * beta)
+        r = 2.0 * q / (1.0 + np.sqrt(1.0 + 4.0 * q))  # the root of r^2 + r = q
+        d = prob.log2_det_a + np.log1p(1.0 / r) / beta
+    w0 = x0[..., 0] + x0[..., 1]
+    scale = 1.0 + (d - d0) / (slope_d * np.where(w0 > 0, w0, 1.0))
+    scale = np.where(np.isfinite(scale) & (scale > 1.0) & (slope_d > 0), scale, 1.0)
+    x = x0.copy()
+    x[..., :2] *= scale[..., None]
+    return x
+
+
+def _model_price(t: np.ndarray, a: np.ndarray, ib: np.ndarray, ok: np.ndarray) -> float:
+    """Maximizer of the modelled dual (one cell): on the piece serving the loops of the
+    ``i`` largest thresholds, ``sum (a - ib log lam) = 1`` in closed form; the piece is
+    the first whose supergradient at its lower threshold is >= 0, else the kink there."""
+    order = np.argsort(-np.where(ok, t, -np.inf))[: int(ok.sum())]
+    if order.size == 0:
+        return float("nan")
+    ts, ca, cb = t[order], np.cumsum(a[order]), np.cumsum(ib[order])
+    s_minus = ca - np.log(ts) * cb - 1.0  # the supergradient just below each threshold
+    hit = np.flatnonzero(s_minus >= 0)
+    i = int(hit[0]) if hit.size else order.size  # loops served on the piece above t_i
+    if i == 0:
+        return float(ts[0])
+    smooth = np.exp((ca[i - 1] - 1.0) / cb[i - 1]) if cb[i - 1] > 0 else np.inf
+    lower = ts[i] if i < order.size else 0.0
+    return float(min(max(smooth, lower), ts[i - 1]))
+
+
+def _local_model(lam: float, use: np.ndarray, psi: np.ndarray, slope: np.ndarray, pen, ok):
+    """Refit of the per-loop models at an evaluation at ``lam`` (one cell, per-loop uses
+    ``use`` of the priced resource at the free minimizers, values ``psi``, ``slope = d use
+    / d lam``): the use linear in
+    ``log lam`` (``w(lam') = a - ib log lam'``, exact to first order) and the threshold
+    from a quadratic model of ``psi`` in ``log lam`` (``psi' = lam use``, ``psi'' = lam
+    use + lam^2 slope``), the root nearest ``lam`` (to third order when it is near)."""
+    g1 = lam * use
+    g2 = g1 + lam * lam * slope
+    r = pen - psi
+    disc = g1 * g1 + 2.0 * g2 * r
+    dl = np.where(disc >= 0.0, 2.0 * r / (g1 + np.sqrt(np.maximum(disc, 0.0))), r / g1)
+    ib = -lam * slope
+    ok = ok & (use > 0) & (ib >= 0) & np.isfinite(dl + ib + psi)
+    t = np.where(ok, lam * np.exp(np.clip(np.where(ok, dl, 0.0), -5.0, 5.0)), 0.0)
+    ib = np.where(ok, ib, 0.0)
+    return t, np.where(ok, use + ib * np.log(lam), 0.0), ib, ok
+
+
+def _maximize_dual_price(
     prob: JointProblem,
     allowed: np.ndarray,
     req_x: np.ndarray,
     lam0: np.ndarray,
-    j: int,
     x0: np.ndarray,
+    warm: tuple[np.ndarray, np.ndarray] | None = None,
+    j: int = 0,
 ) -> _Dual:
-    """:func:`_maximize_dual` along price ``j``: returns the dual at the maximizer found,
-    evaluated exactly (converged per-loop minima)."""
-    n, k = prob.shape
-    thr, x_thr = _thresholds(prob, allowed, lam0, j, x0)
-    order = np.argsort(-np.where(allowed, thr, -np.inf), axis=1)
-    t_sorted = np.take_along_axis(thr, order, axis=1)
-    m = allowed.sum(axis=1)
-    rows = np.arange(n)
+    """:func:`_maximize_dual` along price ``j``, per cell (the search is scalar); the start
+    below is the bandwidth price's (``j = 0``); along the CPU price, ``lam0`` and ``x0``.
 
-    def at(lam_j: np.ndarray, start: np.ndarray, max_iter: int = 3) -> _Dual:
-        lam = lam0.copy()
-        lam[:, j] = np.maximum(lam_j, 1e-300)
-        return _dual_at(prob, lam, allowed, req_x, start, max_iter)
-
-    # Smallest i (largest threshold) with s^-(t_i) >= 0, the loop at t_i counted in.
-    lo = np.zeros(n, dtype=int)
-    hi = m.copy()  # i = m means: no threshold qualifies (every allowed loop served)
-    x_start = x_thr
-    if k <= PROBE_ALL_MAX_K:
-        # Few loops: every threshold probed at once (one batched solve, not log2 K).
-        cells = np.repeat(rows, k)
-        lam_all = lam0[cells].copy()
-        lam_all[:, j] = np.maximum(t_sorted.ravel(), 1e-300)
-        dl = _dual_at(
-            _repeat_cells(prob, cells), lam_all, allowed[cells], req_x[cells], x_thr[cells], 3
+    ``s(lam) = sum_{psi_k < P_k} use_k - 1`` is a supergradient of the concave ``d`` and
+    decreasing: smooth between the loops' thresholds, with a downward jump at each. Each
+    step evaluates the per-loop minima exactly at ``lam``, refits every loop's use and
+    threshold there (:func:`_local_model`) and moves to the maximizer of the modelled dual
+    (:func:`_model_price`: a smooth zero or a kink), kept inside the bracket ``s(lo) > 0 >
+    s(hi)`` of the exact evaluations. Near ``lam`` the models are exact to second order,
+    so the steps converge fast to a smooth maximum or to the threshold of a kink. The
+    first price is the models' fitted at the requirement points
+    (:func:`_exponential_model`), or, for ``warm`` cells (see :func:`_maximize_dual`), the
+    root's price and optimum (measured: the models' price is far off, 1e-12 for 1349, in a
+    `default` K = 1024 cycle that fits but whose root is not proven). Any price gives a
+    valid bound (the last evaluation is converged tightly); the search only makes it tight.
+    """
+    n = prob.shape[0]
+    if n > 1:
+        parts = [
+            _maximize_dual_price(
+                _repeat_cells(prob, np.array([c])),
+                allowed[c : c + 1],
+                req_x[c : c + 1],
+                lam0[c : c + 1],
+                x0[c : c + 1],
+                None
+                if warm is None or not warm[0][c]
+                else (warm[0][c : c + 1], warm[1][c : c + 1]),
+                j,
+            )
+            for c in range(n)
+        ]
+        return _Dual(
+            **{f.name: np.concatenate([getattr(d, f.name) for d in parts]) for f in fields(_Dual)}
         )
-        rank = np.empty_like(order)
-        np.put_along_axis(rank, order, np.arange(k)[None, :].repeat(n, 0), axis=1)
-        incl = rank[cells] <= np.tile(np.arange(k), n)[:, None]
-        s_all = np.where(incl & allowed[cells], dl.use[..., j], 0.0).sum(axis=1) - 1.0
-        ok = (s_all.reshape(n, k) >= 0) & (np.arange(k)[None, :] < m[:, None])
-        lo = np.where(ok.any(axis=1), np.argmax(ok, axis=1), m)
-        hi = lo
-    while np.any(lo < hi):
-        mid = np.where(lo < hi, (lo + hi) // 2, np.minimum(lo, m - 1))
-        dl = at(t_sorted[rows, np.maximum(mid, 0)], x_start)
-        x_start = np.where(allowed[..., None], dl.x, x_start)
-        # Counted by rank, not by psi <= P: the loop at its own threshold is included.
-        incl = np.zeros_like(allowed)
-        np.put_along_axis(incl, order, np.arange(k)[None, :] <= mid[:, None], axis=1)
-        s_minus = np.where(incl & allowed, dl.use[..., j], 0.0).sum(axis=1) - 1.0
-        active = lo < hi
-        lo = np.where(active & (s_minus < 0), mid + 1, lo)
-        hi = np.where(active & (s_minus >= 0), mid, hi)
-    # The piece above t_i serves the i loops of larger thresholds: s > 0 at its bottom
-    # means the smooth maximum lies inside it (s < 0 at its top, where the search failed);
-    # else the maximum is the kink t_i. Newton with that served set, kept in the bracket.
-    i = lo
-    fixed = np.zeros_like(allowed)
-    np.put_along_axis(fixed, order, np.arange(k)[None, :] < i[:, None], axis=1)
-    fixed &= allowed
-    lam_lo = np.where(i < m, t_sorted[rows, np.minimum(i, k - 1)], 0.0)
-    lam_hi = np.where(i > 0, t_sorted[rows, np.maximum(i - 1, 0)], lam_lo)
-    lam_c = lam_lo.copy()
-    settled = i == 0
-    for it_ in range(60):
-        dl = at(lam_c, x_start)
-        x_start = np.where(allowed[..., None], dl.x, x_start)
-        s = np.where(fixed, dl.use[..., j], 0.0).sum(axis=1) - 1.0
-        ds = np.where(fixed, dl.slope[..., j, j], 0.0).sum(axis=1)
-        if it_ == 0:
-            settled |= s <= 0  # the kink at t_i (or lam = 0 when everything fits)
-        lam_lo = np.where(s > 0, lam_c, lam_lo)
-        lam_hi = np.where(s < 0, lam_c, lam_hi)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            new = lam_c - s / ds
-        out = ~((new > lam_lo) & (new < lam_hi)) | ~np.isfinite(new)
-        new = np.where(out, 0.5 * (lam_lo + lam_hi), new)
-        settled |= np.abs(new - lam_c) <= 1e-12 * np.maximum(lam_c, 1e-300)
-        settled |= lam_hi - lam_lo <= 1e-11 * lam_hi
-        lam_c = np.where(settled, lam_c, new)
-        if np.all(settled):
+    pen = prob.penalty[0]
+    e_j = _constraint_matrix(x0.shape[-1])[j]
+    if j > 0:
+        lam, x_start = float(lam0[0, j]), x0.copy()
+    elif warm is not None and warm[0][0] and lam0[0, 0] > 1e-300:
+        lam = float(lam0[0, 0])
+        x_start = np.where(allowed[..., None] & (warm[1] > 0).all(axis=-1)[..., None], warm[1], x0)
+    else:
+        t, a, ib, ok, d_fit = _exponential_model(prob, allowed, x0)
+        lam = _model_price(t[0], a[0], ib[0], ok[0])
+        if not (np.isfinite(lam) and lam > 0):
+            lam = float(lam0[0, 0])
+        x_start = np.where(allowed[..., None], _start_at_price(prob, x0, lam, *d_fit), x0)
+    lo, hi = 0.0, np.inf
+    lam_v = lam0.copy()
+    info: dict = {}
+    for _ in range(SEARCH_MAX_EVALS):
+        lam_v[0, j] = lam
+        lam_k = np.broadcast_to(lam_v[:, None, :], (*prob.shape, lam_v.shape[1]))
+        ev = _price_response(prob, lam_k, x_start, allowed, 12, tol=1e-12, info=info)
+        x, psi, slope = ev
+        x_start = np.where(allowed[..., None], x, x_start)
+        use, sl, psi = x[0] @ e_j, slope[0, :, j, j], psi[0]
+        served = allowed[0] & (psi < pen)
+        s = float(use[served].sum()) - 1.0
+        converged = bool(info["done"].all())
+        if converged and s > 0.0:  # (only converged minima move the bracket)
+            lo = lam
+        elif converged and s < 0.0:
+            hi = lam
+        elif converged:
             break
-    return at(lam_c, x_start, 100)
+        new = _model_price(*_local_model(lam, use, psi, sl, pen, allowed[0]))
+        # By concavity d(lam*) <= d(lam) + s (lam* - lam): stop when the bound at lam is
+        # within 1e-10 of its maximum (it holds at any price; the duality gap that the
+        # served-set search closes is far larger), or lam is converged to rounding.
+        value = float(np.minimum(pen, psi).sum() - lam_v.sum())
+        small = abs(s * (new - lam)) <= 1e-10 * abs(value) or abs(new - lam) <= 1e-12 * lam
+        if converged and (small or (np.isfinite(hi) and hi - lo <= 1e-12 * hi)):
+            return _served_branch(prob, lam_v, allowed, req_x, *ev)
+        if not lo < new < hi:
+            new = (
+                float(np.sqrt(lo * hi))
+                if lo > 0.0 and np.isfinite(hi)
+                else (4.0 * lam if s > 0.0 else 0.25 * lam)
+            )
+        lam = new
+    lam_v[0, j] = lam
+    return _dual_at(prob, lam_v, allowed, req_x, x_start, 100)

@@ -160,6 +160,16 @@ class _BandwidthModel:
         self.t = prob.cycle_s
         self.cost = _CostOfBits(prob)
 
+    @classmethod
+    def of(cls, prob: JointProblem) -> _BandwidthModel:
+        """The model of ``prob``, built once per problem (its arrays are never written;
+        a solve builds it for the same problem several times)."""
+        model = prob.__dict__.get("_bandwidth_model")
+        if model is None:
+            model = cls(prob)
+            object.__setattr__(prob, "_bandwidth_model", model)
+        return model
+
     def evaluate(self, xu: np.ndarray, xd: np.ndarray, derivatives: bool):
         """``(c, d)`` or ``(c, d, g_u, g_d, h_uu, h_ud, h_dd)`` at ``x = (xu, xd)``."""
         k_u, k_d = self.k_u, self.k_d
@@ -287,6 +297,7 @@ def _newton(
     model: _BlockModel | _BandwidthModel | None = None,
     *,
     return_eval: bool = False,
+    model_steps: int = 2,
 ) -> tuple:
     """Feasible-start equality-constrained Newton over the served loops of each cell.
 
@@ -297,9 +308,10 @@ def _newton(
     The coordinates are kept as separate ``(N, K)`` arrays (no stacking in the loop).
     ``return_eval``: also return the per-loop ``(cost, D)`` at the returned optimum (as
     ``model.evaluate`` gives them there, so the caller need not evaluate again).
+    ``model_steps``: steps of :func:`_marginal_start` first (per-loop CPU, every cell active).
     """
     if model is None:
-        model = _BlockModel(prob) if prob.cpu_shared else _BandwidthModel(prob)
+        model = _BlockModel(prob) if prob.cpu_shared else _BandwidthModel.of(prob)
     # Masks only where some loop is not served (usually every loop is).
     mask = None if served.all() else served
 
@@ -324,7 +336,7 @@ def _newton(
     if isinstance(model, _BandwidthModel) and active.all():
         # Two model steps bring the start from ~15% above the optimum to a Newton decrement
         # ~1e-4 of f: about 3 Newton iterations instead of 7.
-        for _ in range(2):
+        for _ in range(model_steps):
             xs, ev = _marginal_start(model, xs, ev, mask)
     while it < max_iter:
         it += 1

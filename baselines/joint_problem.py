@@ -197,6 +197,8 @@ class JointSolution:
 def _repeat_cells(prob: JointProblem, idx: np.ndarray) -> JointProblem:
     """The problem restricted to (or repeating) cells ``idx``, for batched sub-solves
     (arrays already validated: rows are copied without a second validation)."""
+    if prob._batched and prob.shape[0] == 1 and np.size(idx) == 1 and np.ravel(idx)[0] == 0:
+        return prob  # (the one cell itself: its arrays are never written)
     out = object.__new__(JointProblem)
     for f in fields(JointProblem):
         v = getattr(prob, f.name)

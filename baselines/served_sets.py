@@ -24,8 +24,10 @@ from baselines.requirement import _Requirement, _requirement, _strictly_above
 # --------------------------------------------------------------------------------------
 # The solver.
 # --------------------------------------------------------------------------------------
-MAX_SUBSETS = 256
-"""Branch and bound explores at most this many served sets per cell (see solve_joint)."""
+MAX_SUBSETS = 1024
+"""Branch and bound explores at most this many served sets per cell (see solve_joint). Was
+256, which left `default` at K = 64, 200 kHz uncertified (gap 4e-4 of the objective;
+proven with 1024 at +15% time); only cells not proven by then take longer."""
 BB_BATCH = 32
 """Served sets that branch and bound solves together in one batched Newton call."""
 
@@ -148,11 +150,52 @@ def _start_point(
     return np.stack(parts, axis=-1)
 
 
+def _solve_from_hint(
+    prob: JointProblem, served: np.ndarray, hint: np.ndarray, req: _Requirement | None
+) -> tuple:
+    """:func:`_solve_served` (with ``return_eval``) from per-loop points ``hint``, the dual's
+    minimizers at its best price, where the dual's own served set is at or next to its KKT
+    point: the served loops' hints, scaled up to use the whole cell (and CPU) where they
+    use less; where they use more, moved towards the requirement points ``req`` (per-loop
+    CPU; hints below their requirement taken at it) to use it exactly, which stays in the
+    domain (convex, D being concave), else scaled down. A set whose start leaves a served
+    loop outside its domain (there Newton stays put, with a cost that is not finite) is
+    solved again from :func:`_start_point`."""
+    x = np.where(served[..., None], hint, 0.0)
+    w = x[..., 0] + x[..., 1]
+    total = w.sum(axis=1)
+    if req is not None:
+        b = prob.bandwidth_hz[:, None]
+        r = np.stack([np.where(served, req.bu / b, 0.0), np.where(served, req.bd / b, 0.0)], -1)
+        w_r = r[..., 0] + r[..., 1]
+        x = np.where((w < w_r)[..., None], r, x)
+        w = x[..., 0] + x[..., 1]
+        total, total_r = w.sum(axis=1), w_r.sum(axis=1)
+        over = (total > 1.0) & (total_r < 1.0)
+        theta = np.where(over, (1.0 - total_r) / np.where(over, total - total_r, 1.0), 1.0)
+        x = r + theta[:, None, None] * (x - r)
+        total = np.where(over, 1.0, total)
+    x[..., :2] *= 1.0 / np.maximum(total, 1e-300)[:, None, None]
+    if prob.cpu_shared:
+        x[..., 2] *= 1.0 / np.maximum(x[..., 2].sum(axis=1), 1e-300)[:, None]
+    # One model step: the start is near the optimum already (measured: as few iterations).
+    x, nu, it, (c, d) = _newton(prob, x, served, return_eval=True, model_steps=1)
+    bad = np.flatnonzero(~np.all(~served | np.isfinite(c), axis=1))
+    if bad.size:
+        sub = _repeat_cells(prob, bad)
+        xb, nub, itb, (cb, db) = _solve_served(
+            sub, served[bad], None if req is None else req[bad], return_eval=True
+        )
+        x[bad], nu[bad], c[bad], d[bad] = xb, nub, cb, db
+        it += itb
+    return x, nu, it, (c, d)
+
+
 def _cost_and_bits(prob: JointProblem, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per-loop cost and task bits at x (the closed-form path for per-loop CPU)."""
     if prob.cpu_shared:
         return _evaluate(prob, x, derivatives=False)
-    return _BandwidthModel(prob).evaluate(x[..., 0], x[..., 1], False)
+    return _BandwidthModel.of(prob).evaluate(x[..., 0], x[..., 1], False)
 
 
 def _objective(
@@ -222,26 +265,36 @@ def _drop_bounds(
 
 
 def _dual_drop_bounds(
-    prob: JointProblem, allowed: np.ndarray, req: _Requirement, nu: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
+    prob: JointProblem,
+    allowed: np.ndarray,
+    req: _Requirement,
+    nu: np.ndarray,
+    *,
+    return_x: bool = False,
+    warm: tuple[np.ndarray, np.ndarray] | None = None,
+) -> tuple[np.ndarray, ...]:
     """``(base, d)`` with: any solution that gives up the set ``Z`` of allowed loops costs at
     least ``base + sum_{j in Z} d_j``, from the dual at its best price: a solution that gives
     up ``Z`` costs at least ``d(lam) + sum_{j served at lam, in Z}
     (P_j - psi_j) + sum_{j not served at lam, not in Z} (psi_j - P_j)``, which is
     ``base + sum_{j in Z} d_j`` with ``d_j = P_j - psi_j`` and ``base = d(lam) +
     sum_{not served} (psi_j - P_j)`` (every term is a per-loop minimum of the Lagrangian
-    restricted to that loop's choice, so the bound holds at any price)."""
+    restricted to that loop's choice, so the bound holds at any price). ``return_x``: also
+    the per-loop minimizers at that price (starts for the sets' solves, see
+    :func:`_solve_from_hint`). ``warm``: see :func:`_maximize_dual`."""
     b = prob.bandwidth_hz[:, None]
     parts = [np.where(allowed, req.bu / b, 0.0), np.where(allowed, req.bd / b, 0.0)]
     if prob.cpu_shared:
         parts.append(np.ones(prob.shape))
     req_x = np.stack(parts, axis=-1)
     lam0 = np.maximum(nu, 1e-12 * np.abs(nu).max(initial=1.0))
-    dual = _maximize_dual(prob, allowed, req_x, lam0)
+    dual = _maximize_dual(prob, allowed, req_x, lam0, warm)
     psi = np.where(allowed, dual.psi, np.inf)
     out = allowed & (psi >= prob.penalty)
     base = dual.value + np.where(out, psi - prob.penalty, 0.0).sum(axis=1)
     d = np.where(allowed, prob.penalty - psi, np.inf)
+    if return_x:
+        return base, d, np.where(allowed[..., None], dual.x, 0.0)
     return base, d
 
 
@@ -256,6 +309,7 @@ def _branch_and_bound(
     best: np.ndarray,
     it: int,
     req: _Requirement | None = None,
+    hint: np.ndarray | None = None,
 ) -> tuple[np.ndarray, ...]:
     """Best-first search over the set ``Z`` of given-up loops, per open cell.
 
@@ -265,7 +319,8 @@ def _branch_and_bound(
     and sets ``T`` are generated in increasing order of ``sum_T |d|`` (the classic successor
     rule on sorted weights). Each set is solved exactly (convex) until the next bound
     reaches the incumbent, which proves optimality, or ``MAX_SUBSETS`` sets have been tried,
-    in which case ``best - next bound`` is the proven gap.
+    in which case ``best - next bound`` is the proven gap. ``hint``: per-loop start points
+    of the sets' solves (:func:`_solve_from_hint`), else :func:`_start_point`.
     """
     n = prob.shape[0]
     gap = np.zeros(n)
@@ -283,15 +338,17 @@ def _branch_and_bound(
         sub = _repeat_cells(prob, np.array([cell]))
         sub_req = None if req is None else req[np.array([cell])]
         b_cell = float(prob.bandwidth_hz[cell]) * (1.0 + 1e-9)
+        solved = served[cell].tobytes()  # the incumbent's set (the root's, if any)
         # Heap of (bound, last index in `order`, indices of T).
         heap: list[tuple[float, int, tuple[int, ...]]] = [(root_bound, -1, ())]
         tried = popped = 0
         next_bound = np.inf
-        batch_size = 4
+        batch_size = 2
         while heap and not np.isfinite(next_bound):
             # Pop up to batch_size sets below the incumbent and solve them in one batched
             # call; the proof is unchanged (the heap's least bound vs the incumbent). The
-            # batch grows to BB_BATCH: most cells are settled by their first few sets.
+            # batch grows from 4 to BB_BATCH: most cells are settled by their first few sets
+            # (measured: a first batch of 4 is 1.35x faster than 8 at K = 1024, even at 16).
             batch: list[np.ndarray] = []
             batch_size = min(2 * batch_size, BB_BATCH)
             while heap and len(batch) < batch_size:
@@ -312,7 +369,7 @@ def _branch_and_bound(
                 dropped = flip.copy()
                 dropped[order[list(chosen)]] ^= True
                 cand = allowed[cell] & ~dropped
-                if np.array_equal(cand, served[cell]) or not np.any(cand):
+                if cand.tobytes() == solved or not cand.any():
                     continue
                 # An optimum serves only loops that beat their penalty, so its served set
                 # fits: a set whose requirements exceed the cell needs no solve.
@@ -326,9 +383,13 @@ def _branch_and_bound(
             cands = np.array(batch)
             rows = np.zeros(len(batch), dtype=int)
             big = _repeat_cells(sub, rows)
-            xc, nuc, itc = _solve_served(big, cands, None if sub_req is None else sub_req[rows])
+            big_req = None if sub_req is None else sub_req[rows]
+            if hint is None:
+                xc, nuc, itc, cd = _solve_served(big, cands, big_req, return_eval=True)
+            else:
+                xc, nuc, itc, cd = _solve_from_hint(big, cands, hint[rows + cell], big_req)
             it += itc
-            cost, _ = _objective(big, xc, cands)
+            cost, _ = _objective(big, xc, cands, cd)
             val = np.where(np.all(np.isfinite(cost), axis=1), cost.sum(axis=1), np.inf)
             i = int(np.argmin(val))
             if val[i] < best[cell]:

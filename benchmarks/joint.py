@@ -1,6 +1,6 @@
 """Benchmark of the joint multi-loop optimum (issue: schemes).
 
-    python -m benchmarks.joint [--quick]
+    python -m benchmarks.joint [--quick] [--congested-only | --decision-only]
 
 Prints, in one run:
 
@@ -19,7 +19,8 @@ Targets: K = 1024 in at most 5 ms uncongested; congested at most 10 ms at K = 16
 at K = 1024, every decision certified (gap <= 1e-6).
 The line ``joint_ms_k1024=<x> exponent=<y> slsqp_ratio_k8=<z>`` gives the uncongested
 figures; the last line reads ``joint_ms_k16_congested=<x> joint_ms_k1024_congested=<y>
-max_rel_gap=<z>`` (K = 16: the slower of 100 and 200 kHz).
+max_rel_gap=<z>`` (K = 16: the slower of 100 and 200 kHz). ``--congested-only`` runs
+section 4 alone (same last line); ``--decision-only`` section 1 alone (its K = 1024 line).
 """
 
 from __future__ import annotations
@@ -138,7 +139,18 @@ def scheme_table(n_seeds: int, steps: int | None) -> list[tuple[str, float, floa
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="fewer cycles and seeds")
+    only = parser.add_mutually_exclusive_group()
+    only.add_argument("--congested-only", action="store_true", help="section 4 alone")
+    only.add_argument("--decision-only", action="store_true", help="section 1 alone")
     args = parser.parse_args(argv)
+    if not args.congested_only:
+        _uncongested(args)
+    if not args.decision_only:
+        _congested(args)
+    return 0
+
+
+def _uncongested(args: argparse.Namespace) -> None:
     ks = (4, 16, 64, 256, 1024)
     cycles = 5 if args.quick else 30
     print("JointOptimal decision time per cycle (median; mean and max over the cycles):")
@@ -152,6 +164,9 @@ def main(argv: list[str] | None = None) -> int:
         )
     slope = float(np.polyfit(np.log(ks), np.log(times), 1)[0])
     print(f"  scaling exponent (log t vs log K): {slope:.2f}  (K log K would read about 1.1)")
+    if args.decision_only:
+        print(f"joint_ms_k1024={times[-1] * 1e3:.3f} exponent={slope:.2f}")
+        return
     t_slsqp, t_joint8, slsqp_gap = slsqp_time(8)
     ratio = t_slsqp / t_joint8
     print(
@@ -168,6 +183,9 @@ def main(argv: list[str] | None = None) -> int:
     for name, mean, se in rows:
         print(f"| {name} | {mean:.4g} ± {se:.2g} | {100 * (mean / joint - 1):+.1f}% |")
     print(f"joint_ms_k1024={times[-1] * 1e3:.3f} exponent={slope:.2f} slsqp_ratio_k8={ratio:.0f}")
+
+
+def _congested(args: argparse.Namespace) -> None:
     print("\nCongested cells (the served set is the problem): median decision time, worst gap")
     cyc = 5 if args.quick else 20
     cases = [
@@ -188,7 +206,6 @@ def main(argv: list[str] | None = None) -> int:
         f"joint_ms_k16_congested={k16 * 1e3:.3f} joint_ms_k1024_congested={k1024 * 1e3:.3f} "
         f"max_rel_gap={worst:.2e}"
     )
-    return 0
 
 
 if __name__ == "__main__":
