@@ -1,5 +1,8 @@
 """Requirement-aware action (and observation) structure for the learning schedulers.
 
+One concept (hence its size): the requirement map between a policy and the env, with its
+quantile floors and the wrappers that put it into training and deployment.
+
 Physics-informed, not privileged: everything here is computed from the *observation*
 (the observed, possibly delayed or noisy, channel gains) and the scenario's static loop
 configurations, never from the env's true state (``current_gain_*``).
