@@ -34,7 +34,9 @@ takes one polishing step (which squares the residual: the objective is exact to 
 With per-loop CPU the 2x2 blocks are inverted in closed form
 (:class:`_BandwidthModel`), otherwise by batched linear algebra (:class:`_BlockModel`), in
 one iteration (:func:`_newton`). The start gives each served loop the bandwidth it needs to
-beat its penalty plus an equal part of the rest, which lies strictly inside the domain;
+beat its penalty plus an equal part of the rest, which lies strictly inside the domain
+(shared CPU: at equal CPU shares, or where the set fits only with unequal shares at the
+split that needs the least bandwidth, :func:`baselines.served_sets._shared_start`);
 with per-loop CPU two closed-form steps on exponential models of the loops' marginal costs
 (:func:`baselines.joint_newton._marginal_start`) then bring it close to the optimum.
 That requirement is the convex problem ``min B_u + B_d`` s.t.

@@ -253,3 +253,94 @@ def penalty_task_bits(
 
 def _strictly_above(d: np.ndarray) -> np.ndarray:
     return d + 1e-9 * np.maximum(1.0, np.abs(d))
+
+
+# --------------------------------------------------------------------------------------
+# Shared CPU: the least total bandwidth of a served set, over every split of the pool.
+# --------------------------------------------------------------------------------------
+def _shared_cpu_requirement(
+    c_u: np.ndarray,
+    c_d: np.ndarray,
+    rho: np.ndarray,
+    g: np.ndarray,
+    target: np.ndarray,
+    served: np.ndarray,
+    *,
+    outer_iter: int = 64,
+    inner_iter: int = 30,
+) -> tuple[np.ndarray, ...]:
+    """``(bu, bd, y)`` (N, K) minimizing the served loops' total bandwidth ``sum B_u + B_d``
+    s.t. ``u(B_u) + v(B_d) + g/y <= target`` per loop and ``sum y <= 1`` (CPU shares),
+    i.e. the requirements at the best unequal CPU split; ``nan`` in cells where no split
+    fits (``sum`` of the least shares, with infinite bandwidth, ``>= 1``).
+
+    Separable and convex: at a CPU price ``mu`` each loop minimizes ``B_u + B_d + mu y``,
+    whose KKT point has equal marginals ``u' = v'`` and, ``y = sqrt(g/(mu |u'|))``, the
+    constraint ``u + v + sqrt(g mu |u'|) = target`` (solved by Newton in the log
+    bandwidths as :func:`_requirement_newton`, warm-started); ``mu`` is bisected (in log)
+    for ``sum y = 1``. The shares returned are those of the bracket's side with ``sum y <=
+    1`` (so the constraints hold at them); the rest of the pool is left to the caller."""
+    wu_ln2 = _LN2 / rho
+    limit = _LN2 * (1.0 / (rho * c_u) + 1.0 / c_d)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        y_min = np.where(served, g / (target - limit), 0.0)
+    ok = served & (target > limit * (1.0 + 1e-12))
+    fits = np.all(ok | ~served, axis=1) & (y_min.sum(axis=1) < 1.0)
+    cell = served & fits[:, None]
+    tgt = np.where(cell, target, 1.0)
+    # Start: the requirement with the whole pool (finite where the loop can be served).
+    req = _requirement(c_u, c_d, rho, np.where(cell, g, 0.0), 1.0, 1.0 / tgt)
+    s = np.log(np.where(cell & np.isfinite(req.bu), req.bu, 1.0))
+    t = np.log(np.where(cell & np.isfinite(req.bd), req.bd, 1.0))
+    log_tgt = np.log(tgt)
+    gg = np.where(cell, g, 0.0)
+
+    def inner(log_mu: np.ndarray, s: np.ndarray, t: np.ndarray):
+        mu = np.exp(log_mu)[:, None]
+        for _ in range(inner_iter):
+            bu, bd = np.exp(s), np.exp(t)
+            u, u1, su = _inverse_rate_log_derivatives(bu, c_u, wu_ln2)
+            v, v1, sd = _inverse_rate_log_derivatives(bd, c_d, _LN2)
+            c = np.sqrt(gg * mu * -u1)
+            gt = u + v + c
+            e1 = np.log(u1 / v1)
+            e2 = np.log(gt) - log_tgt
+            a21 = (bu * u1 + 0.5 * c * su) / gt
+            a22 = bd * v1 / gt
+            det = su * a22 + sd * a21
+            ds = -(a22 * e1 + sd * e2) / det
+            dt = -(su * e2 - a21 * e1) / det
+            m = np.where(cell, np.maximum(np.abs(ds), np.abs(dt)), 0.0)
+            cap = np.minimum(1.0, 2.0 / np.maximum(m, 1e-300))
+            s = np.where(cell, s + cap * ds, s)
+            t = np.where(cell, t + cap * dt, t)
+            if not m.max(initial=0.0) > 1e-10:
+                break
+        bu, bd = np.exp(s), np.exp(t)
+        u1 = _inverse_rate_log_derivatives(bu, c_u, wu_ln2)[1]
+        y = np.where(cell, np.sqrt(gg / (mu * -u1)), 0.0)
+        return s, t, y
+
+    with np.errstate(all="ignore"):
+        # mu in Hz per unit share: bracket around the scale of the requirements.
+        scale = np.log(np.maximum(np.where(cell, np.exp(s) + np.exp(t), 0.0).sum(axis=1), 1.0))
+        lo, hi = scale - 40.0, scale + 40.0
+        s_hi, t_hi, y_hi = inner(hi, s, t)
+        for _ in range(outer_iter):
+            mid = 0.5 * (lo + hi)
+            s, t, y = inner(mid, s_hi, t_hi)
+            over = y.sum(axis=1) > 1.0
+            lo = np.where(over, mid, lo)
+            hi = np.where(over, hi, mid)
+            keep = ~over[:, None]
+            s_hi, t_hi, y_hi = (
+                np.where(keep, s, s_hi),
+                np.where(keep, t, t_hi),
+                np.where(keep, y, y_hi),
+            )
+            if np.all(hi - lo <= 1e-12 * np.maximum(1.0, np.abs(hi))):
+                break
+    nan = np.nan
+    bu = np.where(served, np.where(fits[:, None], np.exp(s_hi), nan), 0.0)
+    bd = np.where(served, np.where(fits[:, None], np.exp(t_hi), nan), 0.0)
+    return bu, bd, np.where(served, np.where(fits[:, None], y_hi, nan), 0.0)

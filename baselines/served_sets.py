@@ -19,7 +19,12 @@ from baselines.joint_newton import (
 )
 from baselines.joint_problem import JointProblem, JointSolution, _penalty_task_bits, _repeat_cells
 from baselines.p3 import solve_p3
-from baselines.requirement import _Requirement, _requirement, _strictly_above
+from baselines.requirement import (
+    _Requirement,
+    _requirement,
+    _shared_cpu_requirement,
+    _strictly_above,
+)
 
 # --------------------------------------------------------------------------------------
 # The solver.
@@ -93,6 +98,34 @@ def _cpu_share(prob: JointProblem, served: np.ndarray) -> np.ndarray | None:
     return np.where(served, 1.0 / np.maximum(served.sum(axis=1, keepdims=True), 1), 0.0)
 
 
+def _shared_start(prob: JointProblem, served: np.ndarray) -> tuple[np.ndarray, _Requirement]:
+    """Shared CPU: CPU shares (summing to 1) where the served set fits and the requirements
+    at them. The equal split where it fits (the common case, cheapest); else the split that
+    needs the least total bandwidth: a set may fit only with unequal shares (issue 11).
+    Cells where no split fits keep the equal split."""
+    y = _cpu_share(prob, served)
+    req = _required_bandwidth(prob, y)
+    w_eq = np.where(served & np.isfinite(req.w), req.w, np.inf).sum(axis=1, where=served)
+    redo = np.flatnonzero(~(w_eq < prob.bandwidth_hz * (1.0 - 1e-9)) & served.any(axis=1))
+    if not redo.size:
+        return y, req
+    sub, sv = _repeat_cells(prob, redo), served[redo]
+    gam = sub.alpha_cycles_per_bit / (sub.rho * sub.cpu_hz[:, None])
+    target = sub.cycle_s / _strictly_above(_penalty_task_bits(sub))
+    bu, bd, y_r = _shared_cpu_requirement(sub.c_ul_hz, sub.c_dl_hz, sub.rho, gam, target, sv)
+    ok = ~np.isnan(y_r).any(axis=1)
+    rows = redo[ok]
+    if not rows.size:
+        return y, req
+    w, req_bu, req_bd = req.w.copy(), req.bu.copy(), req.bd.copy()
+    # The rest of the pool in proportion: more CPU only eases each loop's constraint.
+    y = y.copy()
+    y[rows] = y_r[ok] / y_r[ok].sum(axis=1, keepdims=True)
+    req_bu[rows], req_bd[rows] = bu[ok], bd[ok]
+    w[rows] = bu[ok] + bd[ok]
+    return y, _Requirement(w, req_bu, req_bd)
+
+
 def _solve_served(
     prob: JointProblem,
     served: np.ndarray,
@@ -111,10 +144,14 @@ def _start_point(
 ) -> np.ndarray:
     """Each served loop's requirement plus an equal part of the spare bandwidth, split in
     the requirement's UL/DL ratio: strictly inside every served loop's domain (where the
-    set fits), since D grows with both bandwidths."""
-    y = _cpu_share(prob, served)
-    if req is None:
-        req = _required_bandwidth(prob, y)
+    set fits), since D grows with both bandwidths. Shared CPU: at the CPU shares of
+    :func:`_shared_start` (equal where the set fits so; ``req`` is then ignored)."""
+    if prob.cpu_shared:
+        y, req = _shared_start(prob, served)
+    else:
+        y = None
+        if req is None:
+            req = _required_bandwidth(prob, y)
     b = prob.bandwidth_hz[:, None]
     n_served = np.maximum(served.sum(axis=1, keepdims=True), 1)
     finite = np.isfinite(req.w)

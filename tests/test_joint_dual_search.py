@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from test_joint_congested import congested_problem
 
-from baselines.joint import solve_joint
+from baselines.joint import enumerate_served_sets, solve_joint
 from baselines.joint_dual import _dual_at, _maximize_dual_price
 from baselines.joint_problem import JointProblem, _repeat_cells
 from baselines.served_sets import _required_bandwidth, _solve_from_hint, _solve_served
@@ -147,9 +147,10 @@ def test_cpu_price_search_finds_the_dual_maximum() -> None:
 
 def test_shared_cpu_set_that_fits_only_with_unequal_cpu_shares() -> None:
     """Measured: a shared-CPU cell (K = 5) whose best served set fits only with unequal CPU
-    shares. Sets started from the equal CPU split (the plain start point, which the
-    exhaustive reference uses too) value it as if it did not fit (37.0, with a certified
-    gap of 0 before); started from the dual's minimizers it is solved: 10.74."""
+    shares. Started from the equal CPU split, sets were valued as if they did not fit (37.0,
+    with a certified gap of 0, in the solver and the exhaustive check alike); the start
+    point now takes the split that needs the least bandwidth: 10.74 in both (see also
+    test_joint_shared_cpu.py)."""
     rng = np.random.default_rng(77)
     probs = [
         congested_problem(
@@ -163,3 +164,5 @@ def test_shared_cpu_set_that_fits_only_with_unequal_cpu_shares() -> None:
     assert float(sol.optimality_gap) <= 1e-6 * float(sol.objective)
     assert np.sum(sol.bandwidth_ul_hz + sol.bandwidth_dl_hz) <= prob.bandwidth_hz[0] * (1 + 1e-9)
     assert np.sum(sol.cpu_hz) <= prob.cpu_hz[0] * (1 + 1e-9)
+    ref = enumerate_served_sets(prob)
+    assert float(ref.objective) == pytest.approx(10.740534520641146, rel=1e-9)
