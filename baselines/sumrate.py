@@ -128,7 +128,25 @@ def sum_rate_lp(
             )
         )
     )
-    zero = np.zeros(r_u.shape)
+    return _lp_vertices(r_u, r_d, rho_, alpha, f, t, d0, w_u, w_d)
+
+
+def _lp_vertices(
+    r_u: np.ndarray,
+    r_d: np.ndarray,
+    rho_: np.ndarray,
+    alpha: np.ndarray,
+    f: np.ndarray,
+    t: np.ndarray,
+    d0: np.ndarray,
+    w_u: np.ndarray,
+    w_d: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`sum_rate_lp` on float arrays that broadcast against the rates' shape
+    (elementwise operations: the same bits as on the broadcast arrays, without building
+    them; the outer search calls this some seventy times per decision)."""
+    shape = np.broadcast_shapes(r_u.shape, r_d.shape)
+    zero = np.zeros(shape)
     with np.errstate(divide="ignore", invalid="ignore"):
         # T/a: raw UL bits when the whole cycle goes to UL + computing; T/b = T R_d.
         ul_full = np.where(r_u > 0, t * r_u * f / (f + alpha * r_u), 0.0)
@@ -138,29 +156,29 @@ def sum_rate_lp(
         den = r_d * f + alpha * r_d * r_u + rho_ * r_u * f
         du_p = np.where(den > 0, (t * r_d + d0) * r_u * f / den, 0.0)
         du_m = np.where(den > 0, (t * r_d - d0) * r_u * f / den, 0.0)
-    cands = (
-        (zero, zero),
-        (zero, np.minimum(d0, dl_full)),
-        (np.minimum(d0 / rho_, ul_full), zero),
-        (du_p, rho_ * du_p - d0),
-        (du_m, rho_ * du_m + d0),
-    )
-    values = []
-    tol_bits = _FEAS_RTOL * (1.0 + d0 + rho_ * ul_full + dl_full)
-    for du, dd in cands:
-        with np.errstate(divide="ignore", invalid="ignore"):
+        cands = (
+            (zero, zero),
+            (zero, np.minimum(d0, dl_full)),
+            (np.minimum(d0 / rho_, ul_full), zero),
+            (du_p, rho_ * du_p - d0),
+            (du_m, rho_ * du_m + d0),
+        )
+        values = []
+        tol_bits = _FEAS_RTOL * (1.0 + d0 + rho_ * ul_full + dl_full)
+        t_max = t * (1.0 + 1e3 * _FEAS_RTOL)
+        for du, dd in cands:
             time = np.where(du > 0, du / r_u + alpha * du / f, 0.0) + np.where(
                 dd > 0, dd / r_d, 0.0
             )
-        ok = (
-            (du >= -tol_bits)
-            & (dd >= -tol_bits)
-            & (time <= t * (1.0 + 1e3 * _FEAS_RTOL))
-            & (np.abs(rho_ * du - dd) <= d0 + tol_bits)
-        )
-        values.append(np.where(ok, w_u * du + w_d * dd, -np.inf))
-    vals = np.stack(values)
-    vertex = np.argmax(vals, axis=0)
+            ok = (
+                (du >= -tol_bits)
+                & (dd >= -tol_bits)
+                & (time <= t_max)
+                & (np.abs(rho_ * du - dd) <= d0 + tol_bits)
+            )
+            values.append(np.where(ok, w_u * du + w_d * dd, -np.inf))
+    # Every candidate has the full shape already (each involves a rate or zero).
+    vertex = np.argmax(np.stack(values), axis=0)
     d_u = np.maximum(np.choose(vertex, [c[0] for c in cands]), 0.0)
     d_d = np.maximum(np.choose(vertex, [c[1] for c in cands]), 0.0)
     return d_u, d_d, w_u * d_u + w_d * d_d, vertex
@@ -242,17 +260,7 @@ def sum_rate_batch(
         b_d = b_max * expit(-z)
         r_u = rate_bps(b_u, c_u)
         r_d = rate_bps(b_d, c_d)
-        d_u, d_d, val, vert = sum_rate_lp(
-            r_u,
-            r_d,
-            rho=rho_,
-            alpha_cycles_per_bit=alpha,
-            cpu_hz=f,
-            cycle_s=t,
-            d0_bits=d0,
-            weight_ul=w_u,
-            weight_dl=w_d,
-        )
+        d_u, d_d, val, vert = _lp_vertices(r_u, r_d, rho_, alpha, f, t, d0, w_u, w_d)
         return val, d_u, d_d, vert, r_u, r_d
 
     # Grid in z = logit(phi), with the end points phi = 0 and 1 (z = -+inf).
