@@ -68,7 +68,7 @@ class BatchedVecEnv(VecEnv):
         super().__init__(n_envs, self.venv.single_observation_space, self.venv.single_action_space)
         self._actions: np.ndarray | None = None
         # As make_vec_env's per-env factory: each env reset with seed + i once built.
-        self._obs, _ = self.venv.reset(seed=[int(seed) + i for i in range(n_envs)])
+        self.venv.reset(seed=[int(seed) + i for i in range(n_envs)])
         self._start_episode()
 
     def _start_episode(self) -> None:
@@ -81,12 +81,12 @@ class BatchedVecEnv(VecEnv):
         options = self._options[0]
         if any(o != options for o in self._options):
             raise ValueError("BatchedVecEnv resets every env with the same options")
-        self._obs, _ = self.venv.reset(seed=list(self._seeds), options=options or None)
+        obs, _ = self.venv.reset(seed=list(self._seeds), options=options or None)
         self.reset_infos = [{} for _ in range(self.num_envs)]
         self._reset_seeds()
         self._reset_options()
         self._start_episode()
-        return self._obs.copy()
+        return obs.copy()
 
     def step_async(self, actions: np.ndarray) -> None:
         self._actions = actions
@@ -103,11 +103,9 @@ class BatchedVecEnv(VecEnv):
         infos: list[dict[str, Any]] = [
             {key: info[key][i] for key in keys} for i in range(self.num_envs)
         ]
-        env_rewards = reward.tolist()
-        for i, item in enumerate(infos):
-            if self.reward_transform != "none":
-                item["env_reward"] = env_rewards[i]
-        if self.reward_transform != "none":
+        if self.reward_transform != "none":  # RewardTransform keeps the env's reward
+            for item, env_reward in zip(infos, reward.tolist(), strict=True):
+                item["env_reward"] = env_reward
             reward = transform_reward(self.reward_transform, self.epsilon, reward)
         dones = np.logical_or(terminated, truncated)
         if dones.any():
@@ -125,7 +123,6 @@ class BatchedVecEnv(VecEnv):
             self._start_episode()
         for i, item in enumerate(infos):
             item["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])
-        self._obs = obs
         return obs.copy(), reward.astype(np.float32), dones, infos
 
     def close(self) -> None:
