@@ -37,10 +37,12 @@ constant optimal vertex it is (checked on 3000 random instances with 40001-point
 developing this; ``tests/test_comparison_schemes.py`` re-checks the final answer against an
 independent LP solve). The solver (:func:`sum_rate_batch`) therefore evaluates ``V`` on a grid
 in ``z = logit(phi)`` (dense near both ends) plus the end points ``phi = 0, 1``, takes the
-``K`` best grid local maxima, refines each by golden-section search on its bracket of two grid
-cells to ``~1e-13`` in ``z`` (golden section needs only unimodality on the bracket, not
-smoothness: a kink where the optimal vertex changes is fine), and keeps the best of the refined
-points and the grid (whose end points ``phi = 0, 1`` are exact). All
+``K`` best grid local maxima, refines each on its bracket of two grid cells by a multi-section
+search (33 evenly spaced samples per round, the bracket shrunk to the best sample's two
+neighbours: a factor 16 per round) to ``1e-13`` in ``z`` (like golden section it needs only
+unimodality on the bracket, not smoothness: a kink where the optimal vertex changes is fine;
+unlike it, a round is one numpy call over many points, so 11 rounds replace 64), and keeps
+the best of the refined points and the grid (whose end points ``phi = 0, 1`` are exact). All
 instances of a batch are solved together in numpy.
 """
 
@@ -73,7 +75,8 @@ bottleneck); ``rho D_u - D_d = -D0`` (DL ahead: the UL is the bottleneck)."""
 
 _FEAS_RTOL = 1e-12
 _GRID_Z_MAX = 36.0  # expit(-36) ~ 2e-16: the grid reaches the ends up to rounding
-_GOLDEN = 0.5 * (np.sqrt(5.0) - 1.0)
+_REFINE_WIDTH_Z = 1e-13  # the refinement stops when every bracket is this narrow in z
+_MAX_REFINE_ROUNDS = 64  # a bracket of two grid cells gets there in 11 rounds of 33 points
 
 
 @dataclass(frozen=True)
@@ -208,16 +211,17 @@ def sum_rate_batch(
     weight_dl: np.ndarray | float = 1.0,
     grid_points: int = 1024,
     n_candidates: int = 6,
-    golden_iterations: int = 64,
+    refine_points: int = 33,
 ) -> SumRateSolution:
     """Solve the sum-rate scheme exactly for a batch of instances (module docstring).
 
     Arguments broadcast together; ``weight_ul=None`` means ``rho``. ``grid_points`` (in
-    ``logit(phi)``), ``n_candidates`` (grid local maxima refined) and ``golden_iterations``
-    control the outer search (the defaults reach ``~1e-13`` in ``logit(phi)``).
+    ``logit(phi)``), ``n_candidates`` (grid local maxima refined) and ``refine_points``
+    (samples per bracket and round of the refinement) control the outer search; the
+    refinement runs until every bracket is narrower than ``~1e-13`` in ``logit(phi)``.
     """
-    if grid_points < 8 or n_candidates < 1 or golden_iterations < 1:
-        raise ValueError("grid_points >= 8, n_candidates >= 1 and golden_iterations >= 1")
+    if grid_points < 8 or n_candidates < 1 or refine_points < 4:
+        raise ValueError("grid_points >= 8, n_candidates >= 1 and refine_points >= 4")
     rho_in = np.asarray(rho, dtype=float)
     w_u_in = rho_in if weight_ul is None else np.asarray(weight_ul, dtype=float)
     arrays = np.broadcast_arrays(
@@ -280,22 +284,31 @@ def sum_rate_batch(
     lo = z_clip[np.maximum(idx - 1, 0)]
     hi = z_clip[np.minimum(idx + 1, n_grid - 1)]
 
-    # Golden-section search on each bracket (all instances and candidates at once).
-    x1 = hi - _GOLDEN * (hi - lo)
-    x2 = lo + _GOLDEN * (hi - lo)
-    f1 = value(x1)[0]
-    f2 = value(x2)[0]
-    for _ in range(golden_iterations):
-        move_left = f1 >= f2  # the maximum lies in [lo, x2]: drop (x2, hi]
-        hi, lo = np.where(move_left, x2, hi), np.where(move_left, lo, x1)
-        x1, x2 = (
-            np.where(move_left, hi - _GOLDEN * (hi - lo), x2),
-            np.where(move_left, x1, lo + _GOLDEN * (hi - lo)),
-        )
-        f_new = value(np.where(move_left, x1, x2))[0]
-        f1, f2 = np.where(move_left, f_new, f2), np.where(move_left, f1, f_new)
-    z_ref = np.where(f1 >= f2, x1, x2)
-    v_ref = np.maximum(f1, f2)
+    # Multi-section search on each bracket (all instances and candidates in one call per
+    # round): sample the bracket at ``refine_points`` evenly spaced points with its ends; on a
+    # unimodal bracket the maximum lies between the best sample's two neighbours, so each
+    # round shrinks the bracket by (refine_points - 1) / 2. Few rounds of many points cost
+    # far fewer numpy calls than golden section's one point per round (the calls, not the
+    # arithmetic, are the cost at a few loops).
+    steps = np.linspace(0.0, 1.0, refine_points)
+    lanes = lo.shape
+    z_ref = np.empty(lanes)
+    v_ref = np.full(lanes, -np.inf)
+    for _ in range(_MAX_REFINE_ROUNDS):
+        z_pts = lo[..., None] + (hi - lo)[..., None] * steps
+        v_pts = value(z_pts.reshape(n_inst, -1))[0].reshape(z_pts.shape)
+        j = np.argmax(v_pts, axis=-1)
+        v_best = np.take_along_axis(v_pts, j[..., None], axis=-1)[..., 0]
+        z_best = np.take_along_axis(z_pts, j[..., None], axis=-1)[..., 0]
+        better = v_best >= v_ref
+        z_ref = np.where(better, z_best, z_ref)
+        v_ref = np.where(better, v_best, v_ref)
+        lo = np.take_along_axis(z_pts, np.maximum(j - 1, 0)[..., None], axis=-1)[..., 0]
+        hi = np.take_along_axis(z_pts, np.minimum(j + 1, refine_points - 1)[..., None], axis=-1)[
+            ..., 0
+        ]
+        if np.all(hi - lo <= _REFINE_WIDTH_Z):
+            break
     # Best of the refined candidates and of the raw grid (the grid includes the end points).
     best_ref = np.argmax(v_ref, axis=1)
     rows = np.arange(n_inst)
