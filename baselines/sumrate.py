@@ -166,10 +166,12 @@ def _lp_vertices(
             (du_p, rho_ * du_p - d0),
             (du_m, rho_ * du_m + d0),
         )
-        values = []
+        # The first three vertices are feasible by construction (each fits the cycle and the
+        # disparity bound on its own), so only the two intersections are checked.
+        values = [zero, w_d * cands[1][1], w_u * cands[2][0]]
         tol_bits = _FEAS_RTOL * (1.0 + d0 + rho_ * ul_full + dl_full)
         t_max = t * (1.0 + 1e3 * _FEAS_RTOL)
-        for du, dd in cands:
+        for du, dd in cands[3:]:
             time = np.where(du > 0, du / r_u + alpha * du / f, 0.0) + np.where(
                 dd > 0, dd / r_d, 0.0
             )
