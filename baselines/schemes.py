@@ -241,15 +241,16 @@ class JointOptimal(Scheme):
     name = "JointOptimal"
     privileged = True
 
-    _params_key: tuple[int, ...] | None = None
+    _params_loops: tuple[LoopConfig, ...] | None = None
     _params: dict[str, np.ndarray] | None = None
 
     def problem(self, state: CellState) -> JointProblem:
         """The joint problem of the cells' current state (what :meth:`allocate` solves)."""
         # Per-loop constants change only with the scenario: cache them (K can be 1000s).
-        key = tuple(id(lp) for lp in state.loops)
-        if key != self._params_key:
-            self._params_key, self._params = key, loop_parameter_arrays(state.loops)
+        # The env's loop tuple is one cached object (Scenario.effective_loops): identity is
+        # the key (an element-wise key costs ~1 ms at K = 1024).
+        if state.loops is not self._params_loops:
+            self._params_loops, self._params = state.loops, loop_parameter_arrays(state.loops)
         return JointProblem.from_loops(
             state.loops,
             bandwidth_hz=state.bandwidth_hz,

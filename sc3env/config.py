@@ -24,8 +24,25 @@ __all__ = ["LoopConfig", "loop_array"]
 
 def loop_array(loops: Sequence[LoopConfig], field: str) -> np.ndarray:
     """``(K,)`` float array of one field (or derived property) of each loop: how every
-    layer turns loop configurations into per-loop arrays."""
+    layer turns loop configurations into per-loop arrays (a fresh array on every call)."""
+    # Schemes read the same fields of the same (cached, immutable) loop tuple every cycle,
+    # and at K = 1024 the Python loop costs about 1 ms: remember the array per tuple. The
+    # entry holds the tuple itself, so its id cannot be reused while the entry lives.
+    if type(loops) is tuple:
+        key = (id(loops), field)
+        hit = _LOOP_ARRAYS.get(key)
+        if hit is not None and hit[0] is loops:
+            return hit[1].copy()
+        arr = np.array([float(getattr(lp, field)) for lp in loops])
+        if len(_LOOP_ARRAYS) >= _LOOP_ARRAYS_MAX:
+            _LOOP_ARRAYS.clear()
+        _LOOP_ARRAYS[key] = (loops, arr)
+        return arr.copy()
     return np.array([float(getattr(lp, field)) for lp in loops])
+
+
+_LOOP_ARRAYS: dict[tuple[int, str], tuple[tuple[LoopConfig, ...], np.ndarray]] = {}
+_LOOP_ARRAYS_MAX = 1024
 
 
 def _is_real(value: Any) -> bool:

@@ -242,3 +242,20 @@ def test_default_scenario_allocation_matters() -> None:
     assert np.mean(stable_joint) > 0.99
     per_loop = ex_joint.mean(0)
     assert np.all(per_loop > 0.05) and np.all(per_loop < 10.0)
+
+
+def test_loop_array_cache_returns_fresh_correct_arrays():
+    """``loop_array`` remembers arrays per loop tuple (a speed path): every call must still
+    return a new array with the tuple's own values, whatever a caller did to an earlier one."""
+    from sc3env.config import loop_array
+
+    loops = (LoopConfig(), LoopConfig(rho=0.3), LoopConfig(rho=0.7))
+    first = loop_array(loops, "rho")
+    np.testing.assert_array_equal(first, [lp.rho for lp in loops])
+    first[:] = -1.0  # a caller mutating its copy must not reach the cache
+    np.testing.assert_array_equal(loop_array(loops, "rho"), [lp.rho for lp in loops])
+    assert loop_array(loops, "rho") is not loop_array(loops, "rho")
+    # Another tuple (equal or not) gets its own values; lists bypass the cache.
+    other = (LoopConfig(rho=0.1), *loops[1:])
+    np.testing.assert_array_equal(loop_array(other, "rho"), [0.1, 0.3, 0.7])
+    np.testing.assert_array_equal(loop_array(list(loops), "cycle_s"), [lp.cycle_s for lp in loops])
