@@ -9,7 +9,7 @@ against the manifest) and the SB3 model is rebuilt from the recorded configurati
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -32,7 +32,13 @@ from agents.storage import (
     space_from_record,
     verify_manifest,
 )
-from agents.structured import RequirementMap, resolve_structure_kwargs, structure_map
+from agents.structured import (
+    EpisodeTracker,
+    RequirementMap,
+    episode_tracker,
+    resolve_structure_kwargs,
+    structure_map,
+)
 
 __all__ = [
     "TrainedAgent",
@@ -75,10 +81,14 @@ class TrainedAgent:
     name: str = "agent"
     structure: RequirementMap | None = None
     privileged = False
+    _tracker: EpisodeTracker | None = field(init=False, default=None, repr=False, compare=False)
+    """The structure's per-env episode statistics (``large_scale="episode"``): reset by
+    ``predict``'s ``episode_start``, as the causal schemes' statistics are."""
 
     def __post_init__(self) -> None:
         if self.structure is None:
             self.structure = structure_of(self.config)
+        self._tracker = episode_tracker(self.structure)
 
     @property
     def env_kwargs(self) -> dict[str, Any]:
@@ -132,7 +142,10 @@ class TrainedAgent:
                 deterministic=deterministic,
             )
         raw = np.asarray(observation)
-        plan = self.structure.plan(raw)
+        large = None
+        if self._tracker is not None:
+            large = self._tracker.update(raw, episode_start)
+        plan = self.structure.plan(raw, large)
         action, state = self.model.predict(
             self.normalize(self.structure.observe(plan)),
             state=state,

@@ -103,6 +103,7 @@ from sc3env.link import rate_bps
 __all__ = [
     "STRUCTURES",
     "STRUCTURE_DEFAULTS",
+    "EpisodeTracker",
     "Plan",
     "RequirementMap",
     "RequirementVecEnv",
@@ -123,6 +124,10 @@ QUANTILE_SCALINGS = ("none", "penalty")
 """``structure_kwargs.quantile_scaling``: ``"penalty"`` scales each loop's quantile by the
 mean penalty over its own (module docstring)."""
 FLOOR_GAINS = ("observed", "quantile")
+LARGE_SCALE_ESTIMATES = ("window", "episode")
+"""``structure_kwargs.large_scale``: the quantile floors' estimate of each link's
+large-scale gain ``L``: from the observation's window (stateless) or from every cycle shown
+since the episode began (:class:`EpisodeTracker`; module docstring)."""
 """``structure_kwargs.floor_gain``: which gain sizes the floors (module docstring)."""
 _PRIOR_WEIGHT = 2.0
 """Pseudo-observations of the nominal path gain in the quantile map's estimate of ``L``
@@ -217,6 +222,7 @@ class RequirementMap:
         quantile_range: Any = (1e-3, 0.5),
         gain_prior_weight: float = _PRIOR_WEIGHT,
         quantile_scaling: str = "none",
+        large_scale: str = "window",
         channel: dict[str, Any] | None = None,
     ) -> None:
         loops = tuple(loops)
@@ -255,6 +261,16 @@ class RequirementMap:
                 f"quantile_scaling must be one of {QUANTILE_SCALINGS}, got {quantile_scaling!r}"
             )
         self.quantile_scaling = quantile_scaling
+        if large_scale not in LARGE_SCALE_ESTIMATES:
+            raise ValueError(
+                f"large_scale must be one of {LARGE_SCALE_ESTIMATES}, got {large_scale!r}"
+            )
+        if large_scale == "episode" and floor_gain != "quantile":
+            raise ValueError(
+                "large_scale='episode' is an estimate of the quantile floors: "
+                "it needs floor_gain='quantile'"
+            )
+        self.large_scale = large_scale
         self.channel = None
         if floor_gain == "quantile":
             if channel is None:
@@ -319,16 +335,19 @@ class RequirementMap:
         return spaces.Box(-1.0, 1.0, (self.n_obs + self.n_features,), dtype=np.float32)
 
     # -- the map -----------------------------------------------------------------------
-    def plan(self, observation: np.ndarray) -> Plan:
-        """Decode gains, requirements, served set and floors from observations."""
+    def plan(self, observation: np.ndarray, large: np.ndarray | None = None) -> Plan:
+        """Decode gains, requirements, served set and floors from observations.
+
+        ``large`` ``(N, 2K)``: the quantile floors' large-scale gains, when the caller
+        tracks them over the episode (:class:`EpisodeTracker`); ``None``: the
+        observation's window estimate (:meth:`window_large_scale`)."""
         obs = np.atleast_2d(np.asarray(observation, dtype=np.float32))
         if obs.shape[-1] != self.n_obs:
             raise ValueError(f"observation must have last dimension {self.n_obs}, got {obs.shape}")
         k = self.k
-        x = obs[:, : 2 * k].astype(np.float64)
-        g = 10.0 ** ((GAIN_SPAN_DB * x + self.center_db) / 10.0)
+        g = self.observed_gains(obs)
         if self.floor_gain == "quantile":
-            return self._quantile_plan(obs, g)
+            return self._quantile_plan(obs, g, large)
         c_u = self.c_per_gain_ul * g[:, :k]
         c_d = self.c_per_gain_dl * g[:, k:]
         req = bandwidth_for_task_bits(
@@ -340,24 +359,44 @@ class RequirementMap:
         slack = self.bandwidth_hz - floor.sum(axis=1)
         return Plan(obs, c_u, c_d, req, served, floor, slack)
 
+    def observed_gains(self, obs: np.ndarray) -> np.ndarray:
+        """The observed (shown) gains ``(N, 2K)`` of observations ``(N, n_obs)``."""
+        x = obs[:, : 2 * self.k].astype(np.float64)
+        return 10.0 ** ((GAIN_SPAN_DB * x + self.center_db) / 10.0)
+
     # -- quantile floors (floor_gain="quantile") ---------------------------------------
-    def conditional_law(
-        self, obs: np.ndarray, gains: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(L, m, s)`` ``(N, 2K)``: each link's law ``g = L p``, ``p ~ (s/2) ncx2(2, 2m/s)``
-        given the observation (module docstring)."""
+    def window_power(self, obs: np.ndarray, gains: np.ndarray) -> tuple[np.ndarray, int]:
+        """Sum ``(N, 2K)`` of the observed powers over the shown CSI and the
+        ``csi_history`` window (divided by ``1 - e``, the MMSE estimate's mean power), and
+        the number of cycles in it."""
         ch = self.channel
         k = self.k
-        e = ch["csi_nmse"]
-        w = ch["csi_history"]
         col = ch["history_col"]
         powers = [gains]
-        for j in range(w):
+        for j in range(ch["csi_history"]):
             xh = obs[:, col + 2 * k * j : col + 2 * k * (j + 1)].astype(np.float64)
             powers.append(10.0 ** ((GAIN_SPAN_DB * xh + self.center_db) / 10.0))
-        total = np.sum(powers, axis=0)
+        return np.sum(powers, axis=0) / (1.0 - ch["csi_nmse"]), len(powers)
+
+    def large_scale_estimate(self, power_sum: np.ndarray, count: np.ndarray | int) -> np.ndarray:
+        """``L`` from a sum of observed powers over ``count`` cycles and the nominal path
+        gain's ``gain_prior_weight`` pseudo-observations."""
         w0 = self.gain_prior_weight
-        large = (total / (1.0 - e) + w0 * self._nominal) / (len(powers) + w0)
+        return (power_sum + w0 * self._nominal) / (count + w0)
+
+    def window_large_scale(self, obs: np.ndarray, gains: np.ndarray) -> np.ndarray:
+        """The stateless estimate of ``L`` ``(N, 2K)``: the observation's window alone."""
+        return self.large_scale_estimate(*self.window_power(obs, gains))
+
+    def conditional_law(
+        self, obs: np.ndarray, gains: np.ndarray, large: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(L, m, s)`` ``(N, 2K)``: each link's law ``g = L p``, ``p ~ (s/2) ncx2(2, 2m/s)``
+        given the observation (module docstring); ``large``: ``L`` if the caller has it."""
+        ch = self.channel
+        e = ch["csi_nmse"]
+        if large is None:
+            large = self.window_large_scale(obs, gains)
         if ch["age_col"] is not None:
             age = np.rint(obs[:, ch["age_col"]].astype(np.float64) * MAX_CSI_DELAY)[:, None]
         else:
@@ -397,8 +436,8 @@ class RequirementMap:
             q = np.minimum(q * self._quantile_scale, q_hi)
         return q
 
-    def _quantile_plan(self, obs: np.ndarray, gains: np.ndarray) -> Plan:
-        law = self.conditional_law(obs, gains)
+    def _quantile_plan(self, obs: np.ndarray, gains: np.ndarray, large: np.ndarray | None) -> Plan:
+        law = self.conditional_law(obs, gains, large)
         large, m, s = law
         n = obs.shape[0]
         ref = self.quantiles(np.zeros((n, self.k)))
@@ -547,6 +586,7 @@ class RequirementMap:
             "quantile_range": list(self.quantile_range),
             "gain_prior_weight": self.gain_prior_weight,
             "quantile_scaling": self.quantile_scaling,
+            "large_scale": self.large_scale,
         }
 
 
@@ -559,8 +599,97 @@ STRUCTURE_DEFAULTS: dict[str, Any] = {
     "quantile_range": [1e-3, 0.5],
     "gain_prior_weight": _PRIOR_WEIGHT,
     "quantile_scaling": "none",
+    "large_scale": "window",
 }
 """Defaults of ``structure_kwargs`` (``train.py`` records them resolved in ``config.json``)."""
+
+
+class EpisodeTracker:
+    """The quantile floors' episode-long estimate of each link's large-scale gain ``L``
+    (``structure_kwargs.large_scale="episode"``), per env of a batch.
+
+    The window estimate (the default) sees 1 + ``csi_history`` cycles, strongly correlated
+    at walking speeds, so in a deep shadow its ``L`` is off by tens of percent and the
+    floors are sized for the wrong quantiles. This tracker sums the observed powers of
+    every distinct cycle shown since the episode began: an episode's first observation
+    contributes its whole window (the shown CSI and the ``csi_history`` earlier cycles, all
+    measured before the first decision), each later one the cycle it newly shows (new when
+    ``t - age`` advances, ``age`` the observation's CSI age). ``L`` is
+    :meth:`RequirementMap.large_scale_estimate` of the sums, so at an episode's first step
+    it equals the window estimate exactly. Causal like the map: it reads observations only,
+    as the causal schemes' online statistics do (:mod:`baselines.causal`). A batch of
+    another size starts every row afresh.
+    """
+
+    def __init__(self, rmap: RequirementMap) -> None:
+        if rmap.large_scale != "episode":
+            raise ValueError("EpisodeTracker needs a map with large_scale='episode'")
+        self.rmap = rmap
+        self._state: tuple[np.ndarray, ...] | None = None  # (sum, count, t, shown)
+
+    def reset(self) -> None:
+        self._state = None
+
+    def _age(self, obs: np.ndarray) -> np.ndarray:
+        ch = self.rmap.channel
+        if ch["age_col"] is None:
+            return np.full(obs.shape[0], int(ch["csi_delay"]), dtype=np.int64)
+        return np.rint(obs[:, ch["age_col"]].astype(np.float64) * MAX_CSI_DELAY).astype(np.int64)
+
+    def _advance(
+        self, obs: np.ndarray, fresh: np.ndarray, state: tuple[np.ndarray, ...] | None
+    ) -> tuple[np.ndarray, ...]:
+        rm = self.rmap
+        gains = rm.observed_gains(obs)
+        window, count0 = rm.window_power(obs, gains)
+        t_new = np.zeros(obs.shape[0], dtype=np.int64)
+        if state is None:
+            return window, np.full(obs.shape[0], float(count0)), t_new, t_new - self._age(obs)
+        total, count, t, shown = state
+        t_new = np.where(fresh, 0, t + 1)
+        shown_new = t_new - self._age(obs)
+        new = ~fresh & (shown_new > shown)
+        one = gains / (1.0 - rm.channel["csi_nmse"])
+        total = np.where(fresh[:, None], window, np.where(new[:, None], total + one, total))
+        count = np.where(fresh, float(count0), count + new)
+        return total, count, t_new, np.where(fresh | new, shown_new, shown)
+
+    def update(
+        self, observation: np.ndarray, episode_start: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Take this step's observations ``(N, n_obs)`` (``episode_start``: rows whose
+        episode begins with them) and return the estimate of ``L`` ``(N, 2K)``."""
+        obs = np.atleast_2d(np.asarray(observation, dtype=np.float32))
+        n = obs.shape[0]
+        state = self._state
+        if state is None or state[0].shape[0] != n:
+            state = None
+            fresh = np.ones(n, dtype=bool)
+        elif episode_start is None:
+            fresh = np.zeros(n, dtype=bool)
+        else:
+            fresh = np.broadcast_to(np.asarray(episode_start, dtype=bool).reshape(-1), (n,))
+        self._state = self._advance(obs, fresh, state)
+        return self.rmap.large_scale_estimate(self._state[0], self._state[1][:, None])
+
+    def peek(self, observation: np.ndarray, row: int) -> np.ndarray:
+        """The estimate ``(1, 2K)`` for one more observation of row ``row``'s episode (a
+        terminal observation), leaving the state as it is."""
+        obs = np.atleast_2d(np.asarray(observation, dtype=np.float32))
+        if self._state is None:
+            state, fresh = None, np.ones(1, dtype=bool)
+        else:
+            state = tuple(a[row : row + 1] for a in self._state)
+            fresh = np.zeros(1, dtype=bool)
+        total, count, _, _ = self._advance(obs, fresh, state)
+        return self.rmap.large_scale_estimate(total, count[:, None])
+
+
+def episode_tracker(rmap: RequirementMap | None) -> EpisodeTracker | None:
+    """A tracker for ``rmap`` if its floors use the episode estimate, else ``None``."""
+    if rmap is None or rmap.large_scale != "episode":
+        return None
+    return EpisodeTracker(rmap)
 
 
 def resolve_structure_kwargs(options: dict[str, Any] | None) -> dict[str, Any]:
@@ -601,10 +730,16 @@ class RequirementWrapper(gym.Wrapper):
         self.observation_space = self.rmap.observation_space()
         self.action_space = env.action_space
         self._plan: Plan | None = None
+        self._tracker = episode_tracker(self.rmap)
+
+    def _make_plan(self, obs: np.ndarray, start: bool) -> Plan:
+        if self._tracker is None:
+            return self.rmap.plan(obs)
+        return self.rmap.plan(obs, self._tracker.update(obs, np.array([start])))
 
     def reset(self, **kwargs: Any) -> tuple[np.ndarray, dict[str, Any]]:
         obs, info = self.env.reset(**kwargs)
-        self._plan = self.rmap.plan(obs)
+        self._plan = self._make_plan(obs, True)
         return self.rmap.observe(self._plan)[0], info
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
@@ -613,7 +748,7 @@ class RequirementWrapper(gym.Wrapper):
         env_action = self.rmap.env_action(self._plan, action)[0]
         obs, reward, terminated, truncated, info = self.env.step(env_action)
         info["env_action"] = env_action
-        self._plan = self.rmap.plan(obs)
+        self._plan = self._make_plan(obs, False)
         return self.rmap.observe(self._plan)[0], reward, terminated, truncated, info
 
 
@@ -625,10 +760,15 @@ class RequirementVecEnv(VecEnvWrapper):
         super().__init__(venv, observation_space=rmap.observation_space())
         self.rmap = rmap
         self._plan: Plan | None = None
+        self._tracker = episode_tracker(rmap)
 
     def reset(self) -> np.ndarray:
         obs = self.venv.reset()
-        self._plan = self.rmap.plan(obs)
+        if self._tracker is None:
+            self._plan = self.rmap.plan(obs)
+        else:
+            start = np.ones(obs.shape[0], dtype=bool)
+            self._plan = self.rmap.plan(obs, self._tracker.update(obs, start))
         return self.rmap.observe(self._plan)
 
     def step_async(self, actions: np.ndarray) -> None:
@@ -638,9 +778,16 @@ class RequirementVecEnv(VecEnvWrapper):
 
     def step_wait(self) -> Any:
         obs, rewards, dones, infos = self.venv.step_wait()
-        for info in infos:
+        tracker = self._tracker
+        for i, info in enumerate(infos):
             term = info.get("terminal_observation")
             if term is not None:
-                info["terminal_observation"] = self.rmap.observe(self.rmap.plan(term))[0]
-        self._plan = self.rmap.plan(obs)
+                # The terminal observation closes its episode: its estimate, not the next's.
+                large = None if tracker is None else tracker.peek(term, i)
+                info["terminal_observation"] = self.rmap.observe(self.rmap.plan(term, large))[0]
+        if tracker is None:
+            self._plan = self.rmap.plan(obs)
+        else:
+            # A done env's observation is its next episode's first (SB3 resets it).
+            self._plan = self.rmap.plan(obs, tracker.update(obs, np.asarray(dones, dtype=bool)))
         return self.rmap.observe(self._plan), rewards, dones, infos

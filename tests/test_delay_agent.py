@@ -120,3 +120,103 @@ def test_gain_prior_weight_and_quantile_scaling() -> None:
         RequirementMap.from_env(env, floor_gain="quantile", gain_prior_weight=-1.0)
     with pytest.raises(ValueError, match="quantile_scaling"):
         RequirementMap.from_env(env, floor_gain="quantile", quantile_scaling="loud")
+
+
+def _episode_reference(observations: list[np.ndarray], k: int, col: int, w: int, center: float):
+    """Independent reference of the episode estimate of L (prior weight 0): every cycle any
+    observation has shown (the shown CSI at index t - 1 and the history rows at t - 1 - j,
+    delay 1), each counted once, then the mean of their decoded powers."""
+    seen: dict[int, np.ndarray] = {}
+    for t, obs in enumerate(observations):
+        rows = [obs[: 2 * k]] + [obs[col + 2 * k * j : col + 2 * k * (j + 1)] for j in range(w)]
+        for j, r in enumerate(rows):
+            seen.setdefault(t - 1 - j, decode_gains(r, center))
+    return np.mean(list(seen.values()), axis=0)
+
+
+def test_episode_estimate_of_the_large_scale_gain() -> None:
+    from agents.structured import EpisodeTracker, RequirementWrapper
+
+    kw = {"scenario": "default", "csi_delay": 1, "csi_history": 4}
+    env = gym.make("sc3env/MultiLoop-v0", **kw)
+    opts = {"floor_gain": "quantile", "gain_prior_weight": 0.0, "large_scale": "episode"}
+    rmap = RequirementMap.from_env(env, **opts)
+    window = RequirementMap.from_env(env, floor_gain="quantile", gain_prior_weight=0.0)
+    tracker = EpisodeTracker(rmap)
+    k, col = rmap.k, rmap.channel["history_col"]
+    obs, _ = env.reset(seed=11)
+    seen = [obs]
+    large = tracker.update(obs, np.array([True]))
+    # At an episode's first step the episode estimate is the window estimate, bitwise.
+    np.testing.assert_array_equal(rmap.plan(obs, large).law[0], window.plan(obs).law[0])
+    rng = np.random.default_rng(0)
+    for _ in range(30):
+        obs, *_ = env.step(rng.uniform(-1, 1, env.action_space.shape).astype(np.float32))
+        seen.append(obs)
+        large = tracker.update(obs, np.array([False]))
+    ref = _episode_reference(seen, k, col, 4, rmap.center_db)
+    np.testing.assert_allclose(large[0], ref, rtol=1e-12)
+    # 35 cycles seen now against the window's 5: the estimates differ.
+    assert not np.allclose(large[0], window.plan(obs).law[0][0], rtol=1e-3, atol=0.0)
+    # A peek at a further observation leaves the state alone; episode_start starts afresh.
+    state = [a.copy() for a in tracker._state]
+    peeked = tracker.peek(seen[3], 0)
+    assert not np.array_equal(peeked, large)
+    for a, b in zip(tracker._state, state, strict=True):
+        np.testing.assert_array_equal(a, b)
+    o2 = obs[None]
+    np.testing.assert_array_equal(
+        tracker.update(obs, np.array([True])),
+        window.window_large_scale(o2, rmap.observed_gains(o2)),
+    )
+    # The wrapper (training, one env) tracks the same estimate over its episode.
+    wrapped = RequirementWrapper(gym.make("sc3env/MultiLoop-v0", **kw), **opts)
+    wrapped.reset(seed=11)
+    raw_seen = [wrapped._plan.obs[0]]
+    for _ in range(30):
+        wrapped.step(rng.uniform(-1, 1, env.action_space.shape).astype(np.float32))
+        raw_seen.append(wrapped._plan.obs[0])
+    ref = _episode_reference(raw_seen, k, col, 4, rmap.center_db)
+    np.testing.assert_allclose(wrapped._plan.law[0][0], ref, rtol=1e-12)
+    with pytest.raises(ValueError, match="large_scale"):
+        RequirementMap.from_env(env, floor_gain="quantile", large_scale="forever")
+    with pytest.raises(ValueError, match="floor_gain"):
+        RequirementMap.from_env(env, large_scale="episode")
+
+
+def test_episode_estimate_in_training_and_deployment_agree() -> None:
+    """The vector wrapper (training, auto-reset across episodes) and a loaded agent's
+    ``predict`` (deployment, reset by ``episode_start``) see the same policy observations."""
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from agents.loading import TrainedAgent
+    from agents.structured import RequirementVecEnv
+
+    kw = {"scenario": "default", "csi_delay": 1, "csi_history": 4, "horizon": 7}
+    opts = {"floor_gain": "quantile", "gain_prior_weight": 0.0, "large_scale": "episode"}
+    venv = DummyVecEnv([lambda: gym.make("sc3env/MultiLoop-v0", **kw) for _ in range(2)])
+    venv.seed(3)
+    rmap = RequirementMap.from_env(venv.envs[0], **opts)
+    wrapped = RequirementVecEnv(venv, rmap)
+    model = PPO("MlpPolicy", wrapped, n_steps=8, batch_size=8, seed=0, device="cpu")
+    config = {
+        "env_kwargs": kw,
+        "hyperparams": {"structure": "requirement", "structure_kwargs": opts},
+    }
+    agent = TrainedAgent(model=model, config=config, structure=rmap)
+    pobs = wrapped.reset()
+    start = np.ones(2, dtype=bool)
+    rng = np.random.default_rng(1)
+    for _ in range(16):  # two episodes and a bit, with the terminal observations
+        raw_obs = wrapped._plan.obs
+        # Deployment's features from the same raw observations and episode starts.
+        large = agent._tracker.update(raw_obs, start)
+        np.testing.assert_array_equal(rmap.observe(rmap.plan(raw_obs, large)), pobs)
+        a = rng.uniform(-1, 1, (2, 2 * rmap.k)).astype(np.float32)
+        pobs, _, dones, infos = wrapped.step(a)
+        start = np.asarray(dones, dtype=bool)
+        for i in np.flatnonzero(dones):
+            term_raw = infos[i]["terminal_observation"]
+            assert term_raw.shape == pobs[i].shape
+    assert agent._tracker._state is not None
