@@ -63,8 +63,12 @@ observation's CSI age): ``g = L p``, ``p ~ (s/2) ncx2(2, 2 m/s)``, ``m = a^(2d) 
 cycle: static configuration). The large-scale gain ``L`` is estimated from the observation
 alone (the map stays stateless): the mean observed power over the shown CSI and the
 ``csi_history`` window, over ``1 - e``, with the nominal path gain of the configured
-distances as a prior of weight ``gain_prior_weight`` (default 2; 0: the window alone). dB
-noise is ignored by the law (an approximation).
+distances as a prior of weight ``gain_prior_weight`` (default 2; 0: the window alone).
+With ``large_scale="episode"`` the sums run instead over every cycle shown since the episode
+began (:class:`EpisodeTracker`: the one piece of state, kept per env by the wrappers and by
+``TrainedAgent.predict`` and reset at an episode's start; the map itself stays pure, taking
+``L`` as an argument of :meth:`RequirementMap.plan`). dB noise is ignored by the law (an
+approximation).
 The policy picks each loop's quantile with its otherwise unused ``a_ul`` half:
 ``q_k = q_lo (q_hi/q_lo)^((a_ul,k + 1)/2)`` (``quantile_range = (q_lo, q_hi)``), with
 ``quantile_scaling="penalty"`` times ``mean_j P_j / P_k`` (capped at ``q_hi``: a loop with a
