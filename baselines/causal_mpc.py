@@ -25,23 +25,22 @@ closed-form times are supported (as for :class:`~baselines.sequential.MPC`).
 
 from __future__ import annotations
 
-from typing import Any, ClassVar
+from typing import Any
 
 import numpy as np
 
 from baselines.causal import Predictive
 from baselines.schemes import SCHEMES
-from baselines.sequential import SequentialProblem, WindowPlanner, _check_env
+from baselines.sequential import Receding, SequentialProblem, WindowPlanner, _check_env
 
 __all__ = ["PredictiveMPC", "PredictiveMPC2", "PredictiveMPC5"]
 
 
-class PredictiveMPC(Predictive):
+class PredictiveMPC(Receding, Predictive):
     """Receding-horizon control over ``horizon`` cycles on MMSE-predicted channels
     (causal: reads only the observation and the static configuration)."""
 
     name = "PredictiveMPC"
-    default_horizon: ClassVar[int] = 5
 
     def __init__(
         self,
@@ -53,10 +52,7 @@ class PredictiveMPC(Predictive):
     ) -> None:
         super().__init__(env, seed=seed, statistics=statistics)
         core = _check_env(env)
-        h = self.default_horizon if horizon is None else horizon
-        if isinstance(h, bool) or not isinstance(h, int | np.integer) or h < 1:
-            raise ValueError(f"horizon must be an integer >= 1, got {horizon!r}")
-        self.horizon = int(h)
+        self.horizon = self._resolve_horizon(horizon)
         sc = core.scenario
         self._episode_cycles = int(sc.horizon)
         self._bandwidth_hz = float(sc.bandwidth_hz)
@@ -92,18 +88,12 @@ class PredictiveMPC(Predictive):
         return super().allocate_causal(obs, age) if alloc is None else alloc
 
 
-class PredictiveMPC2(PredictiveMPC):
-    """:class:`PredictiveMPC` with ``horizon = 2``."""
-
-    name = "PredictiveMPC-H2"
-    default_horizon = 2
+class PredictiveMPC2(PredictiveMPC, horizon=2):
+    """:class:`PredictiveMPC` with ``horizon = 2``: ``"PredictiveMPC-H2"``."""
 
 
-class PredictiveMPC5(PredictiveMPC):
-    """:class:`PredictiveMPC` with ``horizon = 5``."""
-
-    name = "PredictiveMPC-H5"
-    default_horizon = 5
+class PredictiveMPC5(PredictiveMPC, horizon=5):
+    """:class:`PredictiveMPC` with ``horizon = 5``: ``"PredictiveMPC-H5"``."""
 
 
 SCHEMES.update({cls.name: cls for cls in (PredictiveMPC2, PredictiveMPC5)})

@@ -22,16 +22,16 @@ cvxpy reference :func:`baselines.p3_cvxpy.solve_p3_cvxpy` (``method="cvxpy"``).
 
 from __future__ import annotations
 
+from types import SimpleNamespace
 from typing import Literal
 
 import numpy as np
 
 from baselines.p3 import P3Solution, solve_p3
 from sc3env.config import LoopConfig
-from sc3env.control import excess_cost
 from sc3env.cycle import (
     Allocation,
-    cycle_bits,
+    allocation_from_times,
     optimal_allocation_for_bandwidth,
     optimal_times,
 )
@@ -45,6 +45,19 @@ __all__ = [
 ]
 
 Method = Literal["fast", "cvxpy"]
+
+BATCH_INPUTS = (
+    "c_ul_hz",
+    "c_dl_hz",
+    "rho",
+    "alpha_cycles_per_bit",
+    "cpu_hz",
+    "cycle_s",
+    "bandwidth_hz",
+)
+"""The per-loop inputs of a cycle's allocation that the batch solvers
+(:func:`optimal_allocation_batch`, :func:`baselines.sumrate.sum_rate_batch`) take first, in
+this order: SNR coefficients, ``rho``, ``alpha``, ``f``, ``T`` and ``B_max``."""
 
 
 def loop_snr_coefficients(
@@ -137,19 +150,7 @@ def optimal_allocation_batch(
     Returns an :class:`~sc3env.cycle.Allocation` of arrays of the broadcast shape (``feasible``
     is ``True``: the closed form meets every constraint by construction).
     """
-    names = (
-        "c_ul_hz",
-        "c_dl_hz",
-        "rho",
-        "alpha_cycles_per_bit",
-        "cpu_hz",
-        "cycle_s",
-        "bandwidth_hz",
-        "n_state",
-        "log2_det_a",
-        "lqr_scale",
-        "lqr_floor",
-    )
+    names = (*BATCH_INPUTS, "n_state", "log2_det_a", "lqr_scale", "lqr_floor")
     values = (
         c_ul_hz,
         c_dl_hz,
@@ -186,22 +187,8 @@ def optimal_allocation_batch(
     b_u = np.asarray(sol.bandwidth_ul_hz, dtype=float)
     b_d = np.asarray(sol.bandwidth_dl_hz, dtype=float)
     t_u, t_c, t_d, _ = optimal_times(rate_bps(b_u, c_u), rate_bps(b_d, c_d), f, rho_, alpha, big_t)
-    bits_ul, bits_dl, d = cycle_bits(b_u, b_d, t_u, t_c, t_d, f, c_u, c_d, rho_, alpha)
-    excess = excess_cost(d, arrays["n_state"], arrays["log2_det_a"], arrays["lqr_scale"])
-    return Allocation(
-        bandwidth_ul_hz=b_u,
-        bandwidth_dl_hz=b_d,
-        time_ul_s=t_u,
-        time_comp_s=t_c,
-        time_dl_s=t_d,
-        cpu_hz=f,
-        bits_ul=bits_ul,
-        bits_dl=bits_dl,
-        task_bits=d,
-        lqr_cost=excess + arrays["lqr_floor"],
-        stable=d > arrays["log2_det_a"],
-        excess_cost=excess,
-    )
+    params = SimpleNamespace(**arrays)  # the loop parameters, as a LoopConfig names them
+    return allocation_from_times(params, b_u, b_d, t_u, t_c, t_d, f, c_u, c_d)
 
 
 def optimal_allocation_sweep(

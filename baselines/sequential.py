@@ -729,7 +729,30 @@ class WindowPlanner:
         return {"bandwidth_ul_hz": b_u[:1], "bandwidth_dl_hz": b_d[:1]}
 
 
-class MPC(Scheme):
+class Receding:
+    """What :class:`MPC` and its causal twin (:class:`baselines.causal_mpc.PredictiveMPC`)
+    share of the horizon: ``default_horizon``, its check, and the fixed-horizon variants,
+    declared as ``class MPC2(MPC, horizon=2)``: ``default_horizon = 2``, named
+    ``"MPC-H2"`` (the base's name with ``-H<horizon>``)."""
+
+    name: ClassVar[str]
+    default_horizon: ClassVar[int] = 5
+
+    def __init_subclass__(cls, horizon: int | None = None, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        if horizon is not None:
+            cls.name = f"{cls.name}-H{horizon}"
+            cls.default_horizon = horizon
+
+    def _resolve_horizon(self, horizon: int | None) -> int:
+        """``horizon``, or the class's default where None (ValueError unless >= 1)."""
+        h = self.default_horizon if horizon is None else horizon
+        if isinstance(h, bool) or not isinstance(h, int | np.integer) or h < 1:
+            raise ValueError(f"horizon must be an integer >= 1, got {horizon!r}")
+        return int(h)
+
+
+class MPC(Receding, Scheme):
     """Receding-horizon control with perfect lookahead (privileged, non-causal): every cycle
     it solves the convex program over the next ``horizon`` cycles (fewer near the episode's
     end) from the env's true entropy state and plays the first cycle's allocation. With
@@ -738,15 +761,11 @@ class MPC(Scheme):
 
     name = "MPC"
     privileged = True
-    default_horizon: ClassVar[int] = 5
 
     def __init__(self, env: Any, *, seed: int | None = None, horizon: int | None = None) -> None:
         super().__init__(env, seed=seed)
         _check_env(env)
-        h = self.default_horizon if horizon is None else horizon
-        if isinstance(h, bool) or not isinstance(h, int | np.integer) or h < 1:
-            raise ValueError(f"horizon must be an integer >= 1, got {horizon!r}")
-        self.horizon = int(h)
+        self.horizon = self._resolve_horizon(horizon)
         self._planner = WindowPlanner()
         self._myopic = JointOptimal(env)
         self._trace: SequentialProblem | None = None
@@ -770,25 +789,16 @@ class MPC(Scheme):
         return self._myopic.allocate(state) if alloc is None else alloc
 
 
-class MPC1(MPC):
-    """:class:`MPC` with ``horizon = 1`` (the myopic optimum, as a check)."""
-
-    name = "MPC-H1"
-    default_horizon = 1
+class MPC1(MPC, horizon=1):
+    """:class:`MPC` with ``horizon = 1`` (the myopic optimum, as a check): ``"MPC-H1"``."""
 
 
-class MPC2(MPC):
-    """:class:`MPC` with ``horizon = 2``."""
-
-    name = "MPC-H2"
-    default_horizon = 2
+class MPC2(MPC, horizon=2):
+    """:class:`MPC` with ``horizon = 2``: ``"MPC-H2"``."""
 
 
-class MPC5(MPC):
-    """:class:`MPC` with ``horizon = 5``."""
-
-    name = "MPC-H5"
-    default_horizon = 5
+class MPC5(MPC, horizon=5):
+    """:class:`MPC` with ``horizon = 5``: ``"MPC-H5"``."""
 
 
 SCHEMES.update({cls.name: cls for cls in (Clairvoyant, MPC1, MPC2, MPC5)})

@@ -13,8 +13,7 @@ import numpy as np
 
 from baselines.optimal import loop_snr_coefficients
 from sc3env.config import LoopConfig
-from sc3env.control import excess_cost
-from sc3env.cycle import Allocation, cycle_bits, evaluate_allocation
+from sc3env.cycle import Allocation, allocation_from_times, evaluate_allocation
 
 __all__ = [
     "STATIC_TIME_FRACTIONS",
@@ -71,21 +70,4 @@ def static_5g_batch(
     fu, fc, fd = STATIC_TIME_FRACTIONS
     t = loop.cycle_s
     t_u, t_c, t_d = (np.full(b.shape, x * t) for x in (fu, fc, fd))
-    bits_ul, bits_dl, d = cycle_bits(
-        0.5 * b, 0.5 * b, t_u, t_c, t_d, f, c_u, c_d, loop.rho, loop.alpha_cycles_per_bit
-    )
-    excess = excess_cost(d, loop.n_state, loop.log2_det_a, loop.lqr_scale)
-    return Allocation(
-        bandwidth_ul_hz=0.5 * b,
-        bandwidth_dl_hz=0.5 * b,
-        time_ul_s=t_u,
-        time_comp_s=t_c,
-        time_dl_s=t_d,
-        cpu_hz=f,
-        bits_ul=bits_ul,
-        bits_dl=bits_dl,
-        task_bits=d,
-        lqr_cost=excess + loop.lqr_floor,
-        stable=d > loop.log2_det_a,
-        excess_cost=excess,
-    )
+    return allocation_from_times(loop, 0.5 * b, 0.5 * b, t_u, t_c, t_d, f, c_u, c_d)

@@ -53,10 +53,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import expit
 
-from baselines.optimal import loop_snr_coefficients
+from baselines.optimal import BATCH_INPUTS, loop_snr_coefficients
 from sc3env.config import LoopConfig
-from sc3env.control import excess_cost
-from sc3env.cycle import Allocation, cycle_bits, evaluate_allocation
+from sc3env.cycle import Allocation, allocation_from_times, evaluate_allocation
 from sc3env.link import rate_bps
 
 __all__ = [
@@ -243,16 +242,7 @@ def sum_rate_batch(
             )
         )
     )
-    names = (
-        "c_ul_hz",
-        "c_dl_hz",
-        "rho",
-        "alpha_cycles_per_bit",
-        "cpu_hz",
-        "cycle_s",
-        "bandwidth_hz",
-    )
-    for name, v in zip(names, arrays[:7], strict=True):
+    for name, v in zip(BATCH_INPUTS, arrays[:7], strict=True):
         if not np.all(np.isfinite(v)) or not np.all(v > 0):
             raise ValueError(f"{name} must be finite and > 0")
     if not np.all(arrays[2] < 1):
@@ -416,7 +406,8 @@ def sum_rate_sweep(
     shape = sol.bits_ul.shape
     f = np.broadcast_to(f, shape)
     c_u, c_d = np.broadcast_to(c_u, shape), np.broadcast_to(c_d, shape)
-    bits_ul, bits_dl, d = cycle_bits(
+    return allocation_from_times(
+        loop,
         sol.bandwidth_ul_hz,
         sol.bandwidth_dl_hz,
         sol.time_ul_s,
@@ -425,21 +416,4 @@ def sum_rate_sweep(
         f,
         c_u,
         c_d,
-        loop.rho,
-        loop.alpha_cycles_per_bit,
-    )
-    excess = excess_cost(d, loop.n_state, loop.log2_det_a, loop.lqr_scale)
-    return Allocation(
-        bandwidth_ul_hz=sol.bandwidth_ul_hz,
-        bandwidth_dl_hz=sol.bandwidth_dl_hz,
-        time_ul_s=sol.time_ul_s,
-        time_comp_s=sol.time_comp_s,
-        time_dl_s=sol.time_dl_s,
-        cpu_hz=f,
-        bits_ul=bits_ul,
-        bits_dl=bits_dl,
-        task_bits=d,
-        lqr_cost=excess + loop.lqr_floor,
-        stable=d > loop.log2_det_a,
-        excess_cost=excess,
     )

@@ -46,6 +46,7 @@ import tyro
 
 from evaluation.cli import fail, parse
 from evaluation.plotting import pyplot
+from evaluation.report import csv_cell
 from sc3env import ENV_ID
 from sc3env.control import Plant, dynamic_cost, dynamic_entropy_step, lqr_cost_bound
 from sc3env.plant_sim import (
@@ -521,20 +522,12 @@ def speed(seed: int, quick: bool) -> dict[str, Any]:
 # --------------------------------------------------------------------------------------------
 # Output
 # --------------------------------------------------------------------------------------------
-def _fmt(v: Any) -> Any:
-    if isinstance(v, bool | np.bool_):
-        return int(bool(v))
-    if isinstance(v, float | np.floating):
-        return repr(float(v))
-    return v
-
-
 def _write_csv(path: Path, rows: Sequence[dict[str, Any]]) -> None:
     with path.open("w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(list(rows[0]))
         for row in rows:
-            w.writerow([_fmt(v) for v in row.values()])
+            w.writerow([csv_cell(v) for v in row.values()])
 
 
 _STYLE = {

@@ -71,6 +71,7 @@ from evaluation.jobs import (
 )
 from evaluation.results import (
     BOUND_POLICY,
+    CELL_COLUMNS,
     COLUMNS,
     MYOPIC,
     ROLES,
@@ -432,12 +433,7 @@ def bound_rows(results: Sequence[JobResult]) -> list[dict[str, Any]]:
         row = {c: None for c in COLUMNS} | {
             k: run_row[k]
             for k in (
-                "scenario",
-                "param",
-                "value",
-                "seed",
-                "n_loops",
-                "steps",
+                *CELL_COLUMNS,
                 "summed_lqr_floor",
                 "trace_sha",
                 "config_sha256",

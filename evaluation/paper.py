@@ -39,6 +39,7 @@ from baselines.static5g import static_5g_batch
 from baselines.sumrate import sum_rate_sweep
 from evaluation.cli import fail, parse
 from evaluation.plotting import pyplot as _plt
+from evaluation.report import csv_cell
 from sc3env.config import LoopConfig
 from sc3env.cycle import Allocation
 from sc3env.provenance import package_versions as _package_versions
@@ -136,9 +137,15 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
 class Scheme:
     key: str
     label: str
-    name: str
+    """The legend's label (matplotlib mathtext)."""
     style: dict[str, Any]
     sweep: Callable[[np.ndarray], Allocation]
+    name: str = ""
+    """The name in text (the summary, the CSV files); the label where empty."""
+
+    def __post_init__(self) -> None:
+        if not self.name:
+            object.__setattr__(self, "name", self.label)
 
 
 def _schemes(loop: LoopConfig, d0_bits: float) -> list[Scheme]:
@@ -146,27 +153,25 @@ def _schemes(loop: LoopConfig, d0_bits: float) -> list[Scheme]:
         Scheme(
             "optimal",
             "Proposed (Algorithm 1)",
-            "Proposed (Algorithm 1)",
             {"color": "C0", "ls": "-", "lw": 2.2},
             lambda b: optimal_allocation_sweep(loop, bandwidth_hz=b),
         ),
         Scheme(
             "sumrate_text",
             r"[ref1] sum rate, $\rho D_u + D_d$ (text)",
-            "[ref1] sum rate, w = (rho, 1), the text's rho D_u + D_d",
             {"color": "C1", "ls": "-", "lw": 1.6},
             lambda b: sum_rate_sweep(loop, bandwidth_hz=b, d0_bits=d0_bits),
+            "[ref1] sum rate, w = (rho, 1), the text's rho D_u + D_d",
         ),
         Scheme(
             "sumrate_raw",
             r"[ref1] sum rate, $D_u + D_d$ (raw)",
-            "[ref1] sum rate, w = (1, 1), the raw sum D_u + D_d",
             {"color": "C2", "ls": "--", "lw": 1.6},
             lambda b: sum_rate_sweep(loop, bandwidth_hz=b, d0_bits=d0_bits, weight_ul=1.0),
+            "[ref1] sum rate, w = (1, 1), the raw sum D_u + D_d",
         ),
         Scheme(
             "static",
-            "5G static (FDD 1:1, slot format 34)",
             "5G static (FDD 1:1, slot format 34)",
             {"color": "C3", "ls": "-.", "lw": 1.6},
             lambda b: static_5g_batch(loop, bandwidth_hz=b),
@@ -288,15 +293,7 @@ def _write_csv(path: Path, header: Sequence[str], rows: Sequence[Sequence[Any]])
         w = csv.writer(fh)
         w.writerow(header)
         for row in rows:
-            w.writerow([_fmt(v) for v in row])
-
-
-def _fmt(v: Any) -> Any:
-    if isinstance(v, bool | np.bool_):
-        return int(bool(v))
-    if isinstance(v, float | np.floating):
-        return repr(float(v))
-    return v
+            w.writerow([csv_cell(v) for v in row])
 
 
 # --------------------------------------------------------------------------------------------

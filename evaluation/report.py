@@ -38,6 +38,7 @@ __all__ = [
     "OWNED_FILES",
     "SUMMARY_COLUMNS",
     "PolicyStats",
+    "csv_cell",
     "dumps_json",
     "mean_ci",
     "paired_gap",
@@ -382,7 +383,8 @@ def _slug(text: str) -> str:
 # --------------------------------------------------------------------------------------------
 # Tables and files
 # --------------------------------------------------------------------------------------------
-def _csv_cell(v: Any) -> Any:
+def csv_cell(v: Any) -> Any:
+    """A value as a CSV cell: booleans as 0/1, floats as their ``repr`` (exact)."""
     if isinstance(v, bool | np.bool_):
         return int(bool(v))
     if isinstance(v, float | np.floating):
@@ -395,7 +397,7 @@ def write_csv(path: Path, rows: Sequence[dict[str, Any]], columns: Sequence[str]
         w = csv.writer(fh)
         w.writerow(columns)
         for row in rows:
-            w.writerow([_csv_cell(row[c]) for c in columns])
+            w.writerow([csv_cell(row[c]) for c in columns])
 
 
 def _share(sh: tuple[float, float] | None) -> str:

@@ -14,6 +14,7 @@ import numpy as np
 
 __all__ = [
     "BOUND_POLICY",
+    "CELL_COLUMNS",
     "COLUMNS",
     "MYOPIC",
     "ROLES",
@@ -26,16 +27,14 @@ __all__ = [
     "parse_value",
 ]
 
+CELL_COLUMNS = ("scenario", "param", "value", "seed", "n_loops", "steps")
+"""The columns of :data:`COLUMNS` that say which run a row is of (scenario, sweep value, seed)
+and its size: a bound row copies them from its run."""
 COLUMNS = (
     "policy",
     "kind",
     "privileged",
-    "scenario",
-    "param",
-    "value",
-    "seed",
-    "n_loops",
-    "steps",
+    *CELL_COLUMNS,
     "summed_excess_cost",
     "summed_lqr_cost",
     "summed_lqr_floor",

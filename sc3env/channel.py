@@ -653,15 +653,23 @@ def estimated_power(
     return large * _small_scale_power(params, xhat, los_phase)
 
 
-def large_scale_gain(params: ChannelParams, state: ChannelState) -> np.ndarray:
-    """Linear large-scale gains ``B + (2, K)`` (path loss and shadowing) of the state's cycle."""
+def _state_path_loss(
+    params: ChannelParams, state: ChannelState
+) -> tuple[np.ndarray, tuple[int, ...]]:
+    """The path loss (dB) at the state's positions, and the shape ``B + (2, K)`` of the
+    state's gains."""
     if params.mobility != "none":
         pl = path_loss_db(
             params.path_loss_model, params.carrier_hz, np.linalg.norm(state.position_m, axis=-1)
         )
     else:
         pl = params.static_path_loss_db
-    shape = (*state.fading.shape[:-2], 2, params.n_loops)
+    return pl, (*state.fading.shape[:-2], 2, params.n_loops)
+
+
+def large_scale_gain(params: ChannelParams, state: ChannelState) -> np.ndarray:
+    """Linear large-scale gains ``B + (2, K)`` (path loss and shadowing) of the state's cycle."""
+    pl, shape = _state_path_loss(params, state)
     return np.ascontiguousarray(np.broadcast_to(_large(pl, state.shadowing_db), shape))
 
 
@@ -705,13 +713,7 @@ def _gain(
 
 def power_gain(params: ChannelParams, state: ChannelState) -> np.ndarray:
     """Linear power gains ``B + (2, K)`` (UL, DL) of the state's cycle."""
-    if params.mobility != "none":
-        pl = path_loss_db(
-            params.path_loss_model, params.carrier_hz, np.linalg.norm(state.position_m, axis=-1)
-        )
-    else:
-        pl = params.static_path_loss_db
-    shape = (*state.fading.shape[:-2], 2, params.n_loops)
+    pl, shape = _state_path_loss(params, state)
     return _gain(params, pl, state.shadowing_db, state.fading, state.los_phase, shape)
 
 

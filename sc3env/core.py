@@ -21,7 +21,7 @@ from __future__ import annotations
 import copy
 import math
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -39,6 +39,7 @@ from sc3env.action import (
     bandwidth_map,
     softmax,
 )
+from sc3env.config import LoopConfig
 from sc3env.constants import LoopConstants
 from sc3env.costs import CostModel, resolve_cost_model
 from sc3env.cycle import cycle_bits, optimal_times
@@ -51,6 +52,7 @@ __all__ = [
     "INFO_KEYS",
     "MAX_CHUNK_CYCLES",
     "SPACE_FIELDS",
+    "CoreViews",
     "SimCore",
     "StepInfo",
     "check_action",
@@ -670,3 +672,63 @@ class SimCore:
             )
             bits_ul, bits_dl = d / c.rho, d.copy()
         return (b_u, b_d, cpu, t_u, np.asarray(t_c), t_d, bits_ul, bits_dl, np.asarray(d, float))
+
+
+class CoreViews:
+    """What :class:`~sc3env.env.MultiLoopEnv` and :class:`~sc3env.vector.MultiLoopVectorEnv`
+    show of their :class:`SimCore` (``self._core``), the same for both: a single env's arrays
+    are those of a batch of one, without the batch dimensions."""
+
+    _core: SimCore
+    metadata: ClassVar[dict[str, Any]]
+
+    def _check_render_mode(self, render_mode: str | None) -> None:
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(
+                f"render_mode must be one of {self.metadata['render_modes']} or None, "
+                f"got {render_mode!r}"
+            )
+
+    @property
+    def scenario(self) -> Scenario:
+        """The scenario of the current episode."""
+        return self._core.scenario
+
+    @property
+    def loops(self) -> tuple[LoopConfig, ...]:
+        """Per-loop configurations as the cell sees them (:attr:`Scenario.effective_loops`)."""
+        return self._core.scenario.effective_loops
+
+    @property
+    def entropy_state(self) -> np.ndarray | None:
+        """Dynamic mode: each loop's entropy power ``N_i`` (``None`` otherwise)."""
+        entropy = getattr(self._core.cost, "entropy", None)
+        return None if entropy is None else entropy.copy()
+
+    def csi_statistics(self) -> dict[str, Any]:
+        """Known CSI statistics for causal schedulers (``docs/csi.md``): the large-scale
+        gain of the cycle whose CSI the observation shows (UL | DL, ``batch + (2K,)``), the
+        fading model and per-cycle coefficient, and the CSI settings; never a small-scale
+        gain."""
+        return self._core.csi_statistics()
+
+    def action_to_allocation(self, action: np.ndarray) -> dict[str, np.ndarray]:
+        """:func:`sc3env.action.action_to_allocation` with this env's configuration."""
+        return self._core.action_to_allocation(action)
+
+    def allocation_to_action(
+        self,
+        bandwidth_ul_hz: np.ndarray,
+        bandwidth_dl_hz: np.ndarray,
+        *,
+        cpu_hz: np.ndarray | None = None,
+        time_fractions: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """:func:`sc3env.action.allocation_to_action` for this env's action layout.
+
+        With a shared CPU ``cpu_hz`` defaults to an equal split; with
+        ``time_control="action"`` ``time_fractions`` (K, 3) is required.
+        """
+        return self._core.allocation_to_action(
+            bandwidth_ul_hz, bandwidth_dl_hz, cpu_hz, time_fractions
+        )

@@ -17,6 +17,7 @@ from sc3env.link import rate_bps
 
 __all__ = [
     "Allocation",
+    "allocation_from_times",
     "cycle_bits",
     "evaluate_allocation",
     "optimal_allocation_for_bandwidth",
@@ -146,6 +147,58 @@ class Allocation:
         return out
 
 
+_OUTCOME_FIELDS = ("bits_ul", "bits_dl", "task_bits", "lqr_cost", "stable", "excess_cost")
+"""The fields of an :class:`Allocation` that follow from its six decisions (the first fields)."""
+
+
+def allocation_from_times(
+    params: LoopConfig | Any,
+    bandwidth_ul_hz: np.ndarray | float,
+    bandwidth_dl_hz: np.ndarray | float,
+    time_ul_s: np.ndarray | float,
+    time_comp_s: np.ndarray | float,
+    time_dl_s: np.ndarray | float,
+    cpu_hz: np.ndarray | float,
+    snr_coef_ul_hz: np.ndarray | float,
+    snr_coef_dl_hz: np.ndarray | float,
+) -> Allocation:
+    """The bits (:func:`cycle_bits`), then the bound of eq. (9), of bandwidths and times that
+    meet the constraints by construction: an :class:`Allocation` holding the arguments as
+    given (``feasible``, nothing checked; :func:`evaluate_allocation` checks).
+
+    ``params``: a :class:`~sc3env.config.LoopConfig`, or any object with its attributes
+    ``rho, alpha_cycles_per_bit, n_state, log2_det_a, lqr_scale, lqr_floor`` (arrays of
+    loops, e.g. a :class:`types.SimpleNamespace`).
+    """
+    bits_ul, bits_dl, d = cycle_bits(
+        bandwidth_ul_hz,
+        bandwidth_dl_hz,
+        time_ul_s,
+        time_comp_s,
+        time_dl_s,
+        cpu_hz,
+        snr_coef_ul_hz,
+        snr_coef_dl_hz,
+        params.rho,
+        params.alpha_cycles_per_bit,
+    )
+    excess = excess_cost(d, params.n_state, params.log2_det_a, params.lqr_scale)
+    return Allocation(
+        bandwidth_ul_hz=bandwidth_ul_hz,
+        bandwidth_dl_hz=bandwidth_dl_hz,
+        time_ul_s=time_ul_s,
+        time_comp_s=time_comp_s,
+        time_dl_s=time_dl_s,
+        cpu_hz=cpu_hz,
+        bits_ul=bits_ul,
+        bits_dl=bits_dl,
+        task_bits=d,
+        lqr_cost=excess + params.lqr_floor,
+        stable=d > params.log2_det_a,
+        excess_cost=excess,
+    )
+
+
 def _check_constraints(
     loop: LoopConfig,
     b_u: np.ndarray,
@@ -208,32 +261,12 @@ def evaluate_allocation(
             raise ValueError(f"{name} must be finite")
     c_u, c_d = loop.snr_coefficients_hz(gain_ul, gain_dl)
     violations = _check_constraints(loop, b_u, b_d, t_u, t_c, t_d, f)
-    bits_ul, bits_dl, d = cycle_bits(
-        np.maximum(b_u, 0.0),
-        np.maximum(b_d, 0.0),
-        np.maximum(t_u, 0.0),
-        np.maximum(t_c, 0.0),
-        np.maximum(t_d, 0.0),
-        np.maximum(f, 0.0),
-        c_u,
-        c_d,
-        loop.rho,
-        loop.alpha_cycles_per_bit,
-    )
-    excess = excess_cost(d, loop.n_state, loop.log2_det_a, loop.lqr_scale)
+    decisions = (b_u, b_d, t_u, t_c, t_d, f)
+    # What the decisions achieve, clipped at 0, reported with the decisions as given.
+    achieved = allocation_from_times(loop, *(np.maximum(x, 0.0) for x in decisions), c_u, c_d)
     return Allocation(
-        bandwidth_ul_hz=_out(b_u),
-        bandwidth_dl_hz=_out(b_d),
-        time_ul_s=_out(t_u),
-        time_comp_s=_out(t_c),
-        time_dl_s=_out(t_d),
-        cpu_hz=_out(f),
-        bits_ul=_out(bits_ul),
-        bits_dl=_out(bits_dl),
-        task_bits=_out(d),
-        lqr_cost=_out(excess + loop.lqr_floor),
-        stable=_out(d > loop.log2_det_a),
-        excess_cost=_out(excess),
+        *(_out(x) for x in decisions),
+        **{name: _out(getattr(achieved, name)) for name in _OUTCOME_FIELDS},
         feasible=not violations,
         violations=violations,
     )

@@ -22,9 +22,8 @@ import numpy as np
 from gymnasium import spaces
 
 from sc3env import core as _core_module
-from sc3env.config import LoopConfig
 from sc3env.constants import LoopConstants
-from sc3env.core import INFO_KEYS, SimCore, check_action
+from sc3env.core import INFO_KEYS, CoreViews, SimCore, check_action
 from sc3env.costs import CostModel, DynamicCost, StationaryCost, resolve_cost_model
 from sc3env.observation import (
     GAIN_SPAN_DB,
@@ -85,7 +84,7 @@ _scenario_from_kwargs = scenario_from_kwargs
 
 
 # -- the env -------------------------------------------------------------------------------
-class MultiLoopEnv(gym.Env[np.ndarray, np.ndarray]):
+class MultiLoopEnv(CoreViews, gym.Env[np.ndarray, np.ndarray]):
     """
     ## Description
 
@@ -241,11 +240,7 @@ class MultiLoopEnv(gym.Env[np.ndarray, np.ndarray]):
         render_mode: str | None = None,
         **overrides: Any,
     ) -> None:
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(
-                f"render_mode must be one of {self.metadata['render_modes']} or None, "
-                f"got {render_mode!r}"
-            )
+        self._check_render_mode(render_mode)
         self.render_mode = render_mode
         self._base_scenario = scenario_from_kwargs(
             scenario, n_loops, cost_mode, time_control, overrides
@@ -256,16 +251,6 @@ class MultiLoopEnv(gym.Env[np.ndarray, np.ndarray]):
         self.observation_space = spaces.Box(-1.0, 1.0, (self._core.n_obs,), dtype=np.float32)
 
     # -- public views --------------------------------------------------------------------
-    @property
-    def scenario(self) -> Scenario:
-        """The scenario of the current episode."""
-        return self._core.scenario
-
-    @property
-    def loops(self) -> tuple[LoopConfig, ...]:
-        """Per-loop configurations as the cell sees them (:attr:`Scenario.effective_loops`)."""
-        return self._core.scenario.effective_loops
-
     @property
     def n_loops(self) -> int:
         return self._core.k
@@ -281,42 +266,9 @@ class MultiLoopEnv(gym.Env[np.ndarray, np.ndarray]):
         return self._core.current_gains[self._core.k :]
 
     @property
-    def entropy_state(self) -> np.ndarray | None:
-        """Dynamic mode: each loop's entropy power ``N_i`` (``None`` otherwise)."""
-        entropy = getattr(self._core.cost, "entropy", None)
-        return None if entropy is None else entropy.copy()
-
-    @property
     def cycle(self) -> int:
         """Cycles completed in this episode."""
         return self._core.t
-
-    def csi_statistics(self) -> dict[str, Any]:
-        """Known CSI statistics for causal schedulers (``docs/csi.md``): the large-scale
-        gain of the cycle whose CSI the observation shows (UL | DL, ``(2K,)``), the fading
-        model and per-cycle coefficient, and the CSI settings; never a small-scale gain."""
-        return self._core.csi_statistics()
-
-    def action_to_allocation(self, action: np.ndarray) -> dict[str, np.ndarray]:
-        """:func:`sc3env.action.action_to_allocation` with this env's configuration."""
-        return self._core.action_to_allocation(action)
-
-    def allocation_to_action(
-        self,
-        bandwidth_ul_hz: np.ndarray,
-        bandwidth_dl_hz: np.ndarray,
-        *,
-        cpu_hz: np.ndarray | None = None,
-        time_fractions: np.ndarray | None = None,
-    ) -> np.ndarray:
-        """:func:`sc3env.action.allocation_to_action` for this env's action layout.
-
-        With a shared CPU ``cpu_hz`` defaults to an equal split; with
-        ``time_control="action"`` ``time_fractions`` (K, 3) is required.
-        """
-        return self._core.allocation_to_action(
-            bandwidth_ul_hz, bandwidth_dl_hz, cpu_hz, time_fractions
-        )
 
     # -- Gymnasium API -------------------------------------------------------------------
     def reset(

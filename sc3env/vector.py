@@ -23,8 +23,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from sc3env import env as _env_module
-from sc3env.config import LoopConfig
-from sc3env.core import SimCore, check_action
+from sc3env.core import CoreViews, SimCore, check_action
 from sc3env.env import scenario_from_kwargs
 from sc3env.observation import gain_center_db
 from sc3env.render import render_ansi, render_rgb
@@ -34,7 +33,7 @@ from sc3env.seeding import reseed
 __all__ = ["MultiLoopVectorEnv"]
 
 
-class MultiLoopVectorEnv(VectorEnv):
+class MultiLoopVectorEnv(CoreViews, VectorEnv):
     """N :class:`~sc3env.env.MultiLoopEnv` in lockstep, batched over ``(N, K)`` arrays.
 
     Arguments are those of :class:`~sc3env.env.MultiLoopEnv` plus ``num_envs``. Observations
@@ -62,11 +61,7 @@ class MultiLoopVectorEnv(VectorEnv):
     ) -> None:
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(
-                f"render_mode must be one of {self.metadata['render_modes']} or None, "
-                f"got {render_mode!r}"
-            )
+        self._check_render_mode(render_mode)
         if max_episode_steps is not None:
             overrides["horizon"] = max_episode_steps
         self.num_envs = num_envs
@@ -92,14 +87,6 @@ class MultiLoopVectorEnv(VectorEnv):
 
     # -- views ---------------------------------------------------------------------------
     @property
-    def scenario(self) -> Scenario:
-        return self._core.scenario
-
-    @property
-    def loops(self) -> tuple[LoopConfig, ...]:
-        return self._core.scenario.effective_loops
-
-    @property
     def current_gain_ul(self) -> np.ndarray:
         """``(N, K)`` true UL gains of the cycle the next action applies to."""
         return self._core.current_gains[:, : self._k]
@@ -107,30 +94,6 @@ class MultiLoopVectorEnv(VectorEnv):
     @property
     def current_gain_dl(self) -> np.ndarray:
         return self._core.current_gains[:, self._k :]
-
-    @property
-    def entropy_state(self) -> np.ndarray | None:
-        entropy = getattr(self._core.cost, "entropy", None)
-        return None if entropy is None else entropy.copy()
-
-    def csi_statistics(self) -> dict[str, Any]:
-        """:meth:`sc3env.env.MultiLoopEnv.csi_statistics` batched: gains ``(N, 2K)``."""
-        return self._core.csi_statistics()
-
-    def action_to_allocation(self, action: np.ndarray) -> dict[str, np.ndarray]:
-        return self._core.action_to_allocation(action)
-
-    def allocation_to_action(
-        self,
-        bandwidth_ul_hz: np.ndarray,
-        bandwidth_dl_hz: np.ndarray,
-        *,
-        cpu_hz: np.ndarray | None = None,
-        time_fractions: np.ndarray | None = None,
-    ) -> np.ndarray:
-        return self._core.allocation_to_action(
-            bandwidth_ul_hz, bandwidth_dl_hz, cpu_hz, time_fractions
-        )
 
     # -- API -----------------------------------------------------------------------------
     def reset(

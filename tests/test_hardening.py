@@ -172,6 +172,13 @@ def test_plant_from_file_matches_the_plant():
     assert arm.lqr_floor == pytest.approx(plant.lqr_floor, rel=1e-9)
 
 
+def _load_fails(path, text: str, match: str) -> None:
+    """Writing ``text`` to ``path`` makes :meth:`Scenario.load` fail with ``match``."""
+    path.write_text(text)
+    with pytest.raises(ValueError, match=match):
+        Scenario.load(path)
+
+
 def test_plant_npz_and_disagreeing_numbers(tmp_path):
     a = np.array([[1.5, 0.0], [0.0, 3.0]])
     np.savez(
@@ -180,35 +187,25 @@ def test_plant_npz_and_disagreeing_numbers(tmp_path):
     plant = load_plant("p.npz", tmp_path)
     assert plant.log2_det_a == pytest.approx(math.log2(4.5))
     f = tmp_path / "c.toml"
-    f.write_text('[[loops]]\nplant = "p.npz"\nn_state = 3\n')
-    with pytest.raises(ValueError, match=r"c\.toml: loops\[0\]: n_state=3 disagrees"):
-        Scenario.load(f)
-    f.write_text('[[loops]]\nplant = "missing.npz"\n')
-    with pytest.raises(ValueError, match=r"c\.toml: loops\[0\]: plant file .*missing\.npz"):
-        Scenario.load(f)
-    f.write_text("[[loops]]\nplant = {A = [[2.0]], B = [[1.0]], Q = [[1.0]], R = [[0.0]]}\n")
-    with pytest.raises(ValueError, match="missing matrices"):
-        Scenario.load(f)
+    text = '[[loops]]\nplant = "p.npz"\nn_state = 3\n'
+    _load_fails(f, text, r"c\.toml: loops\[0\]: n_state=3 disagrees")
+    text = '[[loops]]\nplant = "missing.npz"\n'
+    _load_fails(f, text, r"c\.toml: loops\[0\]: plant file .*missing\.npz")
+    text = "[[loops]]\nplant = {A = [[2.0]], B = [[1.0]], Q = [[1.0]], R = [[0.0]]}\n"
+    _load_fails(f, text, "missing matrices")
 
 
 def test_file_errors_name_the_file_the_loop_and_the_field(tmp_path):
     f = tmp_path / "bad.toml"
-    f.write_text(
+    text = (
         "[[loops]]\nn_state = 4\nlog2_det_a = 2.0\n\n"
         "[[loops]]\nn_state = 4\nlog2_det_a = 2.0\nrho = 2.0\n"
     )
-    with pytest.raises(ValueError, match=r"bad\.toml: loops\[1\]: rho must be"):
-        Scenario.load(f)
-    f.write_text("rho = [0.01, 0.01, 5.0, 0.01]\n")
-    with pytest.raises(ValueError, match=r"bad\.toml: per-loop field, loops\[2\]: rho must be"):
-        Scenario.load(f)
-    f.write_text("rho = = 1\n")
-    with pytest.raises(ValueError, match=r"bad\.toml: not valid TOML"):
-        Scenario.load(f)
-    y = tmp_path / "bad.yaml"
-    y.write_text("a: [1, 2\n")
-    with pytest.raises(ValueError, match=r"bad\.yaml: not valid YAML"):
-        Scenario.load(y)
+    _load_fails(f, text, r"bad\.toml: loops\[1\]: rho must be")
+    text = "rho = [0.01, 0.01, 5.0, 0.01]\n"
+    _load_fails(f, text, r"bad\.toml: per-loop field, loops\[2\]: rho must be")
+    _load_fails(f, "rho = = 1\n", r"bad\.toml: not valid TOML")
+    _load_fails(tmp_path / "bad.yaml", "a: [1, 2\n", r"bad\.yaml: not valid YAML")
 
 
 # --------------------------------------------------------------------------------------

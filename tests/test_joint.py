@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from _helpers import JOINT_PER_LOOP_FIELDS
 from scipy.optimize import minimize, minimize_scalar
 
 from baselines.joint import JointProblem, solve_joint
@@ -279,18 +280,7 @@ def test_batched_equals_one_by_one() -> None:
     stacked = JointProblem(
         **{
             f: np.stack([getattr(p, f)[0] for p in probs])
-            for f in (
-                "c_ul_hz",
-                "c_dl_hz",
-                "rho",
-                "alpha_cycles_per_bit",
-                "cycle_s",
-                "n_state",
-                "log2_det_a",
-                "lqr_scale",
-                "cpu_hz",
-                "penalty",
-            )
+            for f in (*JOINT_PER_LOOP_FIELDS, "cpu_hz", "penalty")
         },
         bandwidth_hz=np.array([p.bandwidth_hz[0] for p in probs]),
     )

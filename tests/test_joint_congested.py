@@ -71,6 +71,19 @@ def congested_problem(
     )
 
 
+def unequal_cpu_share_cell() -> JointProblem:
+    """The measured shared-CPU cell (seed 77, second draw, K = 5) whose best served set fits
+    only with unequal CPU shares (optimum 10.7405...)."""
+    rng = np.random.default_rng(77)
+    probs = [
+        congested_problem(
+            rng, int(rng.integers(5, 17)), float(rng.uniform(0.05, 0.95)), cpu_shared=True
+        )
+        for _ in range(2)
+    ]
+    return probs[1]
+
+
 def capped_cost_curves(prob: JointProblem, grid_hz: np.ndarray) -> np.ndarray:
     """Each loop's capped cost at total bandwidth ``grid_hz`` (best UL/DL split by (P3), own
     CPU), computed from the model's closed forms (sc3env.control), not the solver's code."""

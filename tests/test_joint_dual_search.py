@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_joint_congested import congested_problem
+from test_joint_congested import congested_problem, unequal_cpu_share_cell
 
 from baselines.joint import enumerate_served_sets, solve_joint
 from baselines.joint_dual import _dual_at, _maximize_dual_price
@@ -151,14 +151,7 @@ def test_shared_cpu_set_that_fits_only_with_unequal_cpu_shares() -> None:
     with a certified gap of 0, in the solver and the exhaustive check alike); the start
     point now takes the split that needs the least bandwidth: 10.74 in both (see also
     test_joint_shared_cpu.py)."""
-    rng = np.random.default_rng(77)
-    probs = [
-        congested_problem(
-            rng, int(rng.integers(5, 17)), float(rng.uniform(0.05, 0.95)), cpu_shared=True
-        )
-        for _ in range(2)
-    ]
-    prob = probs[1]
+    prob = unequal_cpu_share_cell()
     sol = solve_joint(prob)
     assert float(sol.objective) == pytest.approx(10.740534520641146, rel=1e-9)
     assert float(sol.optimality_gap) <= 1e-6 * float(sol.objective)

@@ -10,8 +10,9 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from _helpers import JOINT_PER_LOOP_FIELDS
 from scipy.optimize import minimize
-from test_joint_congested import congested_problem
+from test_joint_congested import congested_problem, unequal_cpu_share_cell
 
 import baselines.joint as joint
 from baselines.joint import (
@@ -192,20 +193,7 @@ def tight_shared_problem(rng: np.random.Generator, k: int) -> JointProblem:
     f_min = prob.alpha_cycles_per_bit[0] / (rho * (t / d_pen - limit))
     f_min = np.where(f_min > 0, f_min, 0.0)
     pool = f_min.sum() / rng.uniform(0.1, 0.6)
-    fields = {
-        f: getattr(prob, f)[0]
-        for f in (
-            "c_ul_hz",
-            "c_dl_hz",
-            "rho",
-            "alpha_cycles_per_bit",
-            "cycle_s",
-            "n_state",
-            "log2_det_a",
-            "lqr_scale",
-            "penalty",
-        )
-    }
+    fields = {f: getattr(prob, f)[0] for f in (*JOINT_PER_LOOP_FIELDS, "penalty")}
     return JointProblem(**fields, bandwidth_hz=prob.bandwidth_hz[0], cpu_hz=pool, cpu_shared=True)
 
 
@@ -235,14 +223,7 @@ def _check(prob: JointProblem, ref: float) -> None:
 def test_k5_instance_that_fits_only_with_unequal_shares() -> None:
     """The measured case (seed 77, second draw): HEAD and the exhaustive check both gave
     37.0 with a gap of 0; the best set (loops 1-4) needs unequal CPU shares."""
-    rng = np.random.default_rng(77)
-    probs = [
-        congested_problem(
-            rng, int(rng.integers(5, 17)), float(rng.uniform(0.05, 0.95)), cpu_shared=True
-        )
-        for _ in range(2)
-    ]
-    prob = probs[1]
+    prob = unequal_cpu_share_cell()
     sol = solve_joint(prob)
     assert not _equal_share_fits(prob, sol.served)
     ref = reference_optimum(prob)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from _helpers import paper_loops
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -18,18 +19,7 @@ from sc3env import LoopConfig, lqr_cost_bound, optimal_allocation_for_bandwidth
 from sc3env.cycle import evaluate_allocation
 from sc3env.link import rate_bps
 
-loops = st.builds(
-    LoopConfig.paper,
-    bandwidth_hz=st.floats(1e3, 5e7),
-    cpu_hz=st.floats(1e7, 1e11),
-    power_ul_w=st.floats(1e-3, 10.0),
-    power_dl_w=st.floats(1e-3, 10.0),
-    distance_ul_m=st.floats(10.0, 2e4),
-    distance_dl_m=st.floats(10.0, 2e4),
-    cycle_s=st.floats(1e-3, 1.0),
-    rho=st.floats(1e-3, 0.99),
-    alpha_cycles_per_bit=st.floats(1.0, 1e4),
-)
+loops = paper_loops()
 
 
 @settings(max_examples=80, deadline=None)
