@@ -43,7 +43,11 @@ neighbours: a factor 16 per round) to ``1e-13`` in ``z`` (like golden section it
 unimodality on the bracket, not smoothness: a kink where the optimal vertex changes is fine;
 unlike it, a round is one numpy call over many points, so 11 rounds replace 64), and keeps
 the best of the refined points and the grid (whose end points ``phi = 0, 1`` are exact). All
-instances of a batch are solved together in numpy.
+instances of a batch are solved together in numpy. Where ``V`` is flat near its maximum
+(equal to rounding over a range of splits) the optimum is not unique and the split returned
+is one point of that plateau: the objective is the same, the task bits and the LQR cost the
+split gives can differ in their 7th digit between two correct searches (measured when the
+refinement replaced golden section: SumRate's costs moved by at most 4e-7 relative).
 """
 
 from __future__ import annotations
