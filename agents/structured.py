@@ -101,8 +101,8 @@ from baselines.served_sets import all_subsets, greedy_served
 from sc3env.action import KAPPA_SHARE, KAPPA_UL, allocation_to_action
 from sc3env.config import loop_array
 from sc3env.control import excess_cost
-from sc3env.env import GAIN_SPAN_DB, MAX_CSI_DELAY
 from sc3env.link import rate_bps
+from sc3env.observation import decode_csi_age, decode_gains
 
 __all__ = [
     "STRUCTURES",
@@ -365,8 +365,15 @@ class RequirementMap:
 
     def observed_gains(self, obs: np.ndarray) -> np.ndarray:
         """The observed (shown) gains ``(N, 2K)`` of observations ``(N, n_obs)``."""
-        x = obs[:, : 2 * self.k].astype(np.float64)
-        return 10.0 ** ((GAIN_SPAN_DB * x + self.center_db) / 10.0)
+        return decode_gains(obs[:, : 2 * self.k], self.center_db)
+
+    def csi_age(self, obs: np.ndarray) -> np.ndarray:
+        """Each observation's CSI age in cycles ``(N,)`` (float): its age feature, or the
+        configured delay where the observation has none (quantile floors)."""
+        ch = self.channel
+        if ch["age_col"] is None:
+            return np.full(obs.shape[0], float(ch["csi_delay"]))
+        return decode_csi_age(obs[:, ch["age_col"]])
 
     # -- quantile floors (floor_gain="quantile") ---------------------------------------
     def window_power(self, obs: np.ndarray, gains: np.ndarray) -> tuple[np.ndarray, int]:
@@ -378,8 +385,9 @@ class RequirementMap:
         col = ch["history_col"]
         powers = [gains]
         for j in range(ch["csi_history"]):
-            xh = obs[:, col + 2 * k * j : col + 2 * k * (j + 1)].astype(np.float64)
-            powers.append(10.0 ** ((GAIN_SPAN_DB * xh + self.center_db) / 10.0))
+            powers.append(
+                decode_gains(obs[:, col + 2 * k * j : col + 2 * k * (j + 1)], self.center_db)
+            )
         return np.sum(powers, axis=0) / (1.0 - ch["csi_nmse"]), len(powers)
 
     def large_scale_estimate(self, power_sum: np.ndarray, count: np.ndarray | int) -> np.ndarray:
@@ -401,10 +409,7 @@ class RequirementMap:
         e = ch["csi_nmse"]
         if large is None:
             large = self.window_large_scale(obs, gains)
-        if ch["age_col"] is not None:
-            age = np.rint(obs[:, ch["age_col"]].astype(np.float64) * MAX_CSI_DELAY)[:, None]
-        else:
-            age = np.full((obs.shape[0], 1), float(ch["csi_delay"]))
+        age = self.csi_age(obs)[:, None]
         a2d = np.power(self._a_link[None], 2.0 * age)
         s = np.maximum(1.0 - a2d * (1.0 - e), 0.0)
         return large, a2d * gains / large, s
@@ -635,10 +640,7 @@ class EpisodeTracker:
         self._state = None
 
     def _age(self, obs: np.ndarray) -> np.ndarray:
-        ch = self.rmap.channel
-        if ch["age_col"] is None:
-            return np.full(obs.shape[0], int(ch["csi_delay"]), dtype=np.int64)
-        return np.rint(obs[:, ch["age_col"]].astype(np.float64) * MAX_CSI_DELAY).astype(np.int64)
+        return self.rmap.csi_age(obs).astype(np.int64)
 
     def _advance(
         self, obs: np.ndarray, fresh: np.ndarray, state: tuple[np.ndarray, ...] | None

@@ -48,8 +48,8 @@ from baselines.schemes import (
 )
 from sc3env.channel import ChannelParams
 from sc3env.config import loop_array
-from sc3env.env import GAIN_SPAN_DB, MAX_CSI_DELAY
 from sc3env.link import rate_bps, snr_coefficient_hz
+from sc3env.observation import GAIN_SPAN_DB, decode_csi_age
 
 __all__ = [
     "CausalScheme",
@@ -337,8 +337,7 @@ class CausalScheme(JointOptimal):
                 val[restart] = -1 if key in ("t", "shown") else 0.0
         st["t"] += 1
         if self._age_col is not None:
-            age = np.rint(obs[:, self._age_col].astype(np.float64) * MAX_CSI_DELAY)
-            age = age.astype(np.int64)
+            age = decode_csi_age(obs[:, self._age_col]).astype(np.int64)
         else:
             age = np.minimum(st["t"] + 1, self.delay)
         shown = st["t"] + 1 - age

@@ -18,6 +18,7 @@ __all__ = [
     "GAIN_SPAN_DB",
     "MAX_CSI_DELAY",
     "STATIC_FEATURES",
+    "decode_csi_age",
     "decode_gains",
     "encode_gains_db",
     "gain_center_db",
@@ -63,6 +64,12 @@ def decode_gains(x: np.ndarray, center_db: float) -> np.ndarray:
     """Linear gains of observed values ``x`` (the inverse of :func:`encode_gains_db` inside
     the clip range; a clipped value decodes to the clip edge)."""
     return 10.0 ** ((GAIN_SPAN_DB * np.asarray(x, dtype=float) + center_db) / 10.0)
+
+
+def decode_csi_age(x: np.ndarray) -> np.ndarray:
+    """CSI ages in whole cycles (float) of observed age features ``x`` (``age /
+    MAX_CSI_DELAY``)."""
+    return np.rint(np.asarray(x, dtype=np.float64) * MAX_CSI_DELAY)
 
 
 def static_features(scenario: Scenario, consts: LoopConstants) -> np.ndarray:
