@@ -32,7 +32,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from baselines.joint import JointProblem, loop_parameter_arrays, solve_joint
+from baselines.joint import JointProblem, solve_joint
 from baselines.p3 import solve_p3
 from baselines.static5g import STATIC_TIME_FRACTIONS
 from baselines.sumrate import sum_rate_batch
@@ -241,16 +241,8 @@ class JointOptimal(Scheme):
     name = "JointOptimal"
     privileged = True
 
-    _params_loops: tuple[LoopConfig, ...] | None = None
-    _params: dict[str, np.ndarray] | None = None
-
     def problem(self, state: CellState) -> JointProblem:
         """The joint problem of the cells' current state (what :meth:`allocate` solves)."""
-        # Per-loop constants change only with the scenario: cache them (K can be 1000s).
-        # The env's loop tuple is one cached object (Scenario.effective_loops): identity is
-        # the key (an element-wise key costs ~1 ms at K = 1024).
-        if state.loops is not self._params_loops:
-            self._params_loops, self._params = state.loops, loop_parameter_arrays(state.loops)
         return JointProblem.from_loops(
             state.loops,
             bandwidth_hz=state.bandwidth_hz,
@@ -262,7 +254,6 @@ class JointOptimal(Scheme):
             cost_mode="dynamic" if state.cost_mode == "dynamic" else "stationary",
             penalty=state.penalty,
             entropy_state=state.entropy_state if state.cost_mode == "dynamic" else None,
-            params=self._params,
         )
 
     def allocate(self, state: CellState) -> dict[str, np.ndarray]:
