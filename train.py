@@ -26,6 +26,13 @@ envs' seeds ``seed .. seed + n_envs - 1``) and reports the summed excess cost an
 end, the final and best agents are also scored on separate *test* seeds (never used for
 selection): that is the number to quote.
 
+``--train-env key=value`` (repeated) sets env kwargs of the training envs only, over
+``--env``: a training distribution wider than the target (``--train-env
+shadowing_std_db=11`` shows shadows of 15 dB or more about three times as often). The
+evaluation, test and scheme envs and the agent's recorded ``env_kwargs`` stay the
+target's; the overrides go to ``config.json`` as ``train_env_kwargs``. The spaces and a
+structured policy's map must not change (refused otherwise).
+
 ``--timesteps`` is the run's total: ``--resume CKPT --timesteps N`` continues a checkpoint's
 count (and its VecNormalize statistics, optimizer states, eval history and, if saved, SAC
 replay buffer) up to ``N``, from the safe files only (``--trusted-resume`` for an old
@@ -69,6 +76,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
 
+import numpy as np
 import tyro
 import yaml
 
@@ -95,6 +103,13 @@ class Args:
     """``stationary`` (the paper's bound) or ``dynamic`` (entropy-power recursion)"""
     env: KeyValues = ()
     """extra env kwargs ``key=value`` (repeatable; YAML values), e.g. ``--env n_loops=8``"""
+    train_env: KeyValues = ()
+    """env kwargs of the training envs only, over ``--env`` (repeatable): a training
+    distribution wider than the target env, e.g. ``--train-env shadowing_std_db=11`` shows
+    deep shadows more often. The evaluation, test and scheme envs, the agent's recorded env
+    (``env_kwargs``) and its deployment keep ``--env``'s; the observation and action spaces
+    (and a structured policy's map) must not change, and ``scenario``/``cost_mode`` cannot
+    be set here"""
     hyper: KeyValues = ()
     """hyperparameter overrides ``key=value`` (repeatable; YAML values; dotted = nested)"""
     hyperparams_file: str = ""
@@ -325,6 +340,60 @@ def _check_env(env_kwargs: dict[str, Any]) -> None:
         raise ConfigError(f"{where}{text}") from exc
 
 
+def _same_map(a: Any, b: Any) -> bool:
+    """Two requirement maps (or ``None``) with equal settings and arrays."""
+    if a is None or b is None:
+        return a is b
+    va, vb = vars(a), vars(b)
+    if va.keys() != vb.keys():
+        return False
+    for key, x in va.items():
+        y = vb[key]
+        if isinstance(x, np.ndarray) or isinstance(y, np.ndarray):
+            if not np.array_equal(x, y):
+                return False
+        elif x != y:
+            return False
+    return True
+
+
+def _check_train_env(
+    env_kwargs: dict[str, Any], train_env: dict[str, Any], hyper: dict[str, Any]
+) -> None:
+    """``--train-env`` may widen the training distribution, not change the task: the
+    trained policy must act on the target env (same spaces, same requirement map)."""
+    import gymnasium as gym
+
+    from agents.structured import structure_map
+    from sc3env import ENV_ID
+
+    for key in ("scenario", "cost_mode"):
+        if key in train_env:
+            raise ConfigError(
+                f"--train-env {key}: the training envs take the target's {key} "
+                f"(set it with --{key.replace('_', '-')})"
+            )
+    merged = {**env_kwargs, **train_env}
+    _check_env(merged)
+    target, wide = gym.make(ENV_ID, **env_kwargs), gym.make(ENV_ID, **merged)
+    try:
+        for what in ("observation_space", "action_space"):
+            if getattr(target, what) != getattr(wide, what):
+                raise ConfigError(
+                    f"--train-env {', '.join(sorted(train_env))}: changes the env's {what} "
+                    "(the policy could not act on the target env; use --env)"
+                )
+    finally:
+        target.close()
+        wide.close()
+    name, opts = hyper.get("structure"), hyper.get("structure_kwargs")
+    if not _same_map(structure_map(name, env_kwargs, opts), structure_map(name, merged, opts)):
+        raise ConfigError(
+            f"--train-env {', '.join(sorted(train_env))}: changes the requirement map's "
+            "static configuration (the deployed agent would have another map; use --env)"
+        )
+
+
 def _check_structure(hyper: dict[str, Any], env_kwargs: dict[str, Any]) -> None:
     """A structure that cannot handle the setup fails now, saying what to use instead."""
     from agents.structured import structure_map
@@ -369,6 +438,13 @@ def _check_resume_flags(args: Args, given: set[str], previous: dict[str, Any]) -
             raise ConfigError(
                 f"--resume keeps the checkpoint's env kwargs: --env {', '.join(changed)} "
                 "differs from them (drop it, or start a new run)"
+            )
+    if "train_env" in given:
+        train_env = parse_pairs(args.train_env, "train-env")
+        if _different(train_env, dict(previous.get("train_env_kwargs") or {})):
+            raise ConfigError(
+                "--resume keeps the checkpoint's training envs: --train-env differs from its "
+                "train_env_kwargs (drop it, or start a new run)"
             )
     if "hyperparams_file" in given:
         raise ConfigError(
@@ -440,6 +516,8 @@ class Setup:
     n_envs: int
     reward_transform: str
     train_seeds: set[int]
+    train_env: dict[str, Any] = dataclasses.field(default_factory=dict)
+    """``--train-env``: the training envs' kwargs over ``env_kwargs`` (empty: the same)."""
     overrides: dict[str, Any] = dataclasses.field(default_factory=dict)
     """The ``--hyper`` overrides given on resume (empty for a new run)."""
     resume_from: Path | None = None
@@ -498,6 +576,7 @@ def resolve_setup(args: Args, given: set[str]) -> Setup:
         _check_resume_flags(args, given, previous)
         algo = str(previous["algo"])
         env_kwargs = dict(previous["env_kwargs"])
+        train_env = dict(previous.get("train_env_kwargs") or {})
         overrides = parse_pairs(args.hyper, "hyper")
         if args.structure:
             overrides["structure"] = args.structure
@@ -518,6 +597,7 @@ def resolve_setup(args: Args, given: set[str]) -> Setup:
             "cost_mode": args.cost_mode,
             **parse_pairs(args.env, "env"),
         }
+        train_env = parse_pairs(args.train_env, "train-env")
         hyper = load_hyperparams(
             algo,
             scenario=str(env_kwargs["scenario"]),
@@ -547,6 +627,8 @@ def resolve_setup(args: Args, given: set[str]) -> Setup:
     # Before any scoring: the env, the structure and the algorithm's kwargs must hold.
     _check_env(env_kwargs)
     _check_structure(hyper, env_kwargs)
+    if train_env:
+        _check_train_env(env_kwargs, train_env, hyper)
     resolve_algo_kwargs(hyper)
     return Setup(
         algo=algo,
@@ -556,6 +638,7 @@ def resolve_setup(args: Args, given: set[str]) -> Setup:
         n_envs=n_envs,
         reward_transform=reward_transform,
         train_seeds=train_seeds,
+        train_env=train_env,
         overrides=overrides,
         resume_from=resume_from,
         previous=previous,
@@ -638,7 +721,7 @@ def score_schemes_and_build_envs(
         print(f"[{run_name}] schemes on eval seeds: {text} ({baseline_s:.1f}s)", flush=True)
 
     base_venv = make_vec_env(
-        env_kwargs,
+        {**env_kwargs, **setup.train_env},
         n_envs=setup.n_envs,
         seed=setup.seed,
         subprocess=args.vec_env == "subproc" and setup.n_envs > 1,
@@ -753,6 +836,7 @@ def run_config(state: RunState, **extra: Any) -> dict[str, Any]:
             "algo": setup.algo,
             "env_id": ENV_ID,
             "env_kwargs": setup.env_kwargs,
+            "train_env_kwargs": setup.train_env,
             "hyperparams": setup.hyper,
             "seed": setup.seed,
             "train_env_seeds": sorted(setup.train_seeds),

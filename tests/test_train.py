@@ -126,6 +126,39 @@ def test_same_seed_same_result(out: Path) -> None:
     assert any(not torch.equal(p0[k], other[k]) for k in p0)
 
 
+def test_train_env_widens_the_training_envs_only(out: Path) -> None:
+    """``--train-env``: the training envs take it (the weights are those of training with
+    ``--env``: the evaluation never touches the training), the evaluation and the agent's
+    recorded env keep the target's; a change of the task or of the spaces is refused."""
+    wide = _run(
+        out, "wide", "--timesteps", "256", "--seed", "8", "--train-env", "shadowing_std_db=11"
+    )
+    as_env = _run(
+        out, "wide_env", "--timesteps", "256", "--seed", "8", "--env", "shadowing_std_db=11"
+    )
+    narrow = _run(out, "narrow", "--timesteps", "256", "--seed", "8")
+    config, c_env, c_narrow = (
+        json.loads((r / "config.json").read_text()) for r in (wide, as_env, narrow)
+    )
+    assert config["env_kwargs"] == {"scenario": "default", "cost_mode": "stationary"}
+    assert config["train_env_kwargs"] == {"shadowing_std_db": 11}
+    assert c_narrow["train_env_kwargs"] == {}
+    assert load_agent(wide).env_kwargs == config["env_kwargs"]
+    p_wide, p_env, p_narrow = (_params(r) for r in (wide, as_env, narrow))
+    for key in p_wide:
+        torch.testing.assert_close(p_wide[key], p_env[key], rtol=0, atol=0)
+    assert any(not torch.equal(p_wide[k], p_narrow[k]) for k in p_wide)
+    # Scored on the target env: the schemes' costs are the narrow run's, not the wide env's.
+    assert config["baselines_eval"] == c_narrow["baselines_eval"] != c_env["baselines_eval"]
+    assert "observation_space" in _fails(out, "b1", "--timesteps", "64", "--train-env", "n_loops=2")
+    assert "scenario" in _fails(out, "b2", "--timesteps", "64", "--train-env", "scenario=dense")
+    text = _fails(
+        out, "b3", "--timesteps", "64", "--structure", "requirement",
+        "--train-env", "bandwidth_hz=300e3",
+    )  # fmt: skip
+    assert "requirement map" in text
+
+
 def test_resume_continues_the_timestep_count(out: Path) -> None:
     first = _run(
         out, "first", "--timesteps", "256", "--seed", "7", "--vec-env", "dummy",
