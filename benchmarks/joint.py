@@ -16,7 +16,15 @@ Prints, in one run:
    gap ``optimality_gap / objective`` over the cycles.
 
 Targets: K = 1024 in at most 5 ms uncongested; congested at most 10 ms at K = 16 and 50 ms
-at K = 1024, every decision certified (gap <= 1e-6).
+at K = 1024, every decision certified (gap <= 1e-6). The congested targets were set on a
+machine where the uncongested K = 1024 decision of the code before them took 2.6 ms, so
+section 4 also times that uncongested decision in the same process and prints the congested
+times over it (``k16_over_k1024_uncongested``, ``k1024_congested_over_uncongested``): the
+targets read 10 / 2.6 = 3.8 and 50 / 2.6 = 19 there. The ratios tell a slow machine from a
+slow solver (measured on a 2-core VM where the code before the targets took 10-14 ms for
+that decision, 3.7-5.5x the 2.6 ms, and 368-385 ms at K = 16, 200 kHz against the 76 ms it
+took where the targets were set); this code's own uncongested decision is faster than that
+code's, so the ratios are the stricter reading.
 The line ``joint_ms_k1024=<x> exponent=<y> slsqp_ratio_k8=<z>`` gives the uncongested
 figures; the last line reads ``joint_ms_k16_congested=<x> joint_ms_k1024_congested=<y>
 max_rel_gap=<z>`` (K = 16: the slower of 100 and 200 kHz). ``--congested-only`` runs
@@ -202,6 +210,13 @@ def _congested(args: argparse.Namespace) -> None:
         print(f"  {label:28s} {np.median(t) * 1e3:8.2f} ms (max {t.max() * 1e3:7.2f})  gap {g:.1e}")
     k16 = max(med["dense K=16 @ 100 kHz"], med["dense K=16 @ 200 kHz"])
     k1024 = med["default K=1024 @ half need"]
+    # The machine's speed, in the same process: the uncongested K = 1024 decision.
+    ref = float(np.median(decision_times(1024, 5 if args.quick else 30)))
+    print(
+        f"  uncongested K=1024 (same process) {ref * 1e3:8.2f} ms; "
+        f"k16_over_k1024_uncongested={k16 / ref:.2f} (target 3.8) "
+        f"k1024_congested_over_uncongested={k1024 / ref:.2f} (target 19)"
+    )
     print(
         f"joint_ms_k16_congested={k16 * 1e3:.3f} joint_ms_k1024_congested={k1024 * 1e3:.3f} "
         f"max_rel_gap={worst:.2e}"
