@@ -281,7 +281,12 @@ def _check_agents(args: Args, policies: Sequence[PolicySpec], notes: list[str]) 
                         f"observation/action shapes {want}, but {scenario}{where} gives "
                         f"{have}; drop the agent or that scenario/value"
                     )
-        notes.append(f"`{spec.name}` ({spec.path}) was trained on env kwargs `{trained}`.")
+        wider = (
+            f" (its training envs with `{dict(spec.train_env_kwargs)}` over them)"
+            if spec.train_env_kwargs
+            else ""
+        )
+        notes.append(f"`{spec.name}` ({spec.path}) was trained on env kwargs `{trained}`{wider}.")
 
 
 @dataclass

@@ -34,6 +34,8 @@ class PolicySpec:
     path: str | None = None
     trained_env_kwargs: tuple[tuple[str, Any], ...] = ()
     """Agents: the env kwargs they were trained on."""
+    train_env_kwargs: tuple[tuple[str, Any], ...] = ()
+    """Agents: the training envs' kwargs over those (``train.py --train-env``)."""
     noncausal: bool = False
     """Reads future channels (the dynamic mode's planning references)."""
 
@@ -101,6 +103,7 @@ def agent_spec(path: Path, taken: set[str]) -> PolicySpec:
         env_options=tuple(sorted(options.items())),
         path=str(folder),
         trained_env_kwargs=tuple(sorted(env_kwargs.items())),
+        train_env_kwargs=tuple(sorted(dict(config.get("train_env_kwargs") or {}).items())),
     )
 
 

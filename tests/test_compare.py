@@ -213,14 +213,35 @@ def test_no_agents_is_fine_and_bad_agent_path_fails(tmp_path):
         compare.run(small_args(tmp_path, agents=(tmp_path / "missing",)))
 
 
-def _tiny_agent(folder: Path, env_kwargs: dict) -> Path:
+def _tiny_agent(folder: Path, env_kwargs: dict, **config_extra) -> Path:
     """An untrained PPO saved like a shipped agent (tests the agent path without one)."""
     from agents import make_model, make_vec_env, save_agent
 
     venv = make_vec_env(env_kwargs, n_envs=1, seed=0)
     model = make_model("ppo", venv, {"n_steps": 8, "batch_size": 8}, seed=0)
-    config = {"algo": "ppo", "env_kwargs": env_kwargs, "run_name": "tiny"}
+    config = {"algo": "ppo", "env_kwargs": env_kwargs, "run_name": "tiny", **config_extra}
     return save_agent(folder, model, config)
+
+
+def test_report_names_an_agents_wider_training_envs(tmp_path):
+    """An agent trained with ``train.py --train-env``: the report's note names the overrides
+    beside the env it was trained for (provenance of the row)."""
+    from evaluation.jobs import agent_spec
+
+    agent = _tiny_agent(
+        tmp_path / "wide", {"scenario": "default"}, train_env_kwargs={"shadowing_std_db": 11}
+    )
+    spec = agent_spec(agent, set())
+    assert spec.train_env_kwargs == (("shadowing_std_db", 11),)
+    assert spec.trained_env_kwargs == (("scenario", "default"),)
+    assert (
+        agent_spec(_tiny_agent(tmp_path / "plain", {"scenario": "default"}), set()).train_env_kwargs
+        == ()
+    )
+    out = tmp_path / "out"
+    compare.run(small_args(out, schemes=("JointOptimal",), agents=(agent,)))
+    text = (out / "summary.md").read_text()
+    assert "its training envs with `{'shadowing_std_db': 11}` over them" in text
 
 
 def test_agent_runs_beside_schemes(tmp_path):
