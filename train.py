@@ -76,7 +76,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
 
-import numpy as np
 import tyro
 import yaml
 
@@ -340,23 +339,6 @@ def _check_env(env_kwargs: dict[str, Any]) -> None:
         raise ConfigError(f"{where}{text}") from exc
 
 
-def _same_map(a: Any, b: Any) -> bool:
-    """Two requirement maps (or ``None``) with equal settings and arrays."""
-    if a is None or b is None:
-        return a is b
-    va, vb = vars(a), vars(b)
-    if va.keys() != vb.keys():
-        return False
-    for key, x in va.items():
-        y = vb[key]
-        if isinstance(x, np.ndarray) or isinstance(y, np.ndarray):
-            if not np.array_equal(x, y):
-                return False
-        elif x != y:
-            return False
-    return True
-
-
 def _check_train_env(
     env_kwargs: dict[str, Any], train_env: dict[str, Any], hyper: dict[str, Any]
 ) -> None:
@@ -387,7 +369,8 @@ def _check_train_env(
         target.close()
         wide.close()
     name, opts = hyper.get("structure"), hyper.get("structure_kwargs")
-    if not _same_map(structure_map(name, env_kwargs, opts), structure_map(name, merged, opts)):
+    target_map, wide_map = structure_map(name, env_kwargs, opts), structure_map(name, merged, opts)
+    if target_map is not None and not target_map.same_configuration(wide_map):
         raise ConfigError(
             f"--train-env {', '.join(sorted(train_env))}: changes the requirement map's "
             "static configuration (the deployed agent would have another map; use --env)"

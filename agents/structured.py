@@ -320,6 +320,21 @@ class RequirementMap:
             pen = self.penalty / max(float(self.penalty.max()), 1e-300)
             self._subset_penalty = self._subsets.astype(float) @ np.maximum(pen, 1e-6)
 
+    def same_configuration(self, other: RequirementMap) -> bool:
+        """Whether ``other`` maps every observation and policy action as this map does: the
+        same options and the same static arrays (a map holds nothing else)."""
+        mine, theirs = vars(self), vars(other)
+        if mine.keys() != theirs.keys():
+            return False
+        for key, x in mine.items():
+            y = theirs[key]
+            if isinstance(x, np.ndarray) or isinstance(y, np.ndarray):
+                if not np.array_equal(x, y):
+                    return False
+            elif x != y:
+                return False
+        return True
+
     # -- construction ------------------------------------------------------------------
     @classmethod
     def from_env(cls, env: gym.Env, **options: Any) -> RequirementMap:
